@@ -1,0 +1,150 @@
+"""Data pipeline benchmark on the real Argoverse samples (../shared/data).
+
+Prints one table: for AV1 (the 17 sequences of forecasting_sample + train, with the map files
+there) and AV2 (the 22 train + val scenarios), processing rate per process with 1 and 2 worker
+processes, peak RSS per worker, bytes per processed scene, and the processed-scene loading rate
+through ``torch_geometric.loader.DataLoader`` (load + InteractionGraph + collation, batch 32,
+in-process = one worker). The scene sets are repeated (``--repeat``) for stable timings.
+
+Processing columns: ``e2e`` = scenes / wall / workers (pool start and map parsing included);
+``steady`` = 1 / median per-scene time (build + save, once the map is cached). Loading: ``wall``
+and ``cpu`` (process CPU time; robust to other jobs on the machine) scenes/s.
+
+Usage: python bench/data.py [--repeat 20] [--data ../shared/data]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def make_av1_root(data: Path, dest: Path, repeat: int) -> Path:
+    """``dest/train/data/*.csv``: the 17 real sequences ``repeat`` times (symlinks)."""
+    out = dest / "train" / "data"
+    out.mkdir(parents=True)
+    src = data / "argoverse1"
+    files = sorted(src.glob("forecasting_sample/data/*.csv")) + sorted(src.glob("train/data/*.csv"))
+    for r in range(repeat):
+        for i, f in enumerate(files):
+            os.symlink(f, out / f"{r * 1000 + i + 1}.csv")
+    return dest
+
+
+def make_av2_root(data: Path, dest: Path, repeat: int) -> Path:
+    """``dest/train/<id>/``: the 22 real train + val scenarios ``repeat`` times (symlinks)."""
+    out = dest / "train"
+    out.mkdir(parents=True)
+    folders = sorted((data / "argoverse2" / "train").iterdir()) + \
+        sorted((data / "argoverse2" / "val").iterdir())
+    for r in range(repeat):
+        for f in folders:
+            os.symlink(f, out / f"{f.name}-{r:03d}")
+    return dest
+
+
+def child_process(kind: str, root: str, workers: int, map_dir: str | None) -> None:
+    """Run in a fresh interpreter: process the root, print stats as JSON."""
+    from proin_pyg.data import Argoverse1Dataset, Argoverse2Dataset
+
+    start = time.perf_counter()
+    if kind == "av1":
+        ds = Argoverse1Dataset(root, "train", map_dir=map_dir, num_workers=workers, log=False)
+    else:
+        ds = Argoverse2Dataset(root, "train", num_workers=workers, log=False)
+    wall = time.perf_counter() - start
+    stats = ds.processing_stats
+    rss_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    if workers == 0:
+        rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    sizes = [os.path.getsize(p) for p in ds.processed_paths]
+    print(json.dumps({"n": stats["processed"], "wall": wall, "median": statistics.median(stats["task_s"]),
+                      "rss_mb": rss_kb / 1024, "bytes_mean": sum(sizes) / len(sizes),
+                      "bytes_max": max(sizes), "processed_dir": ds.processed_dir}))
+
+
+def run_processing(kind: str, root: Path, workers: int, map_dir: Path | None) -> dict:
+    processed = root / "processed"
+    shutil.rmtree(processed, ignore_errors=True)
+    cmd = [sys.executable, __file__, "--child", kind, str(root), str(workers), str(map_dir or "")]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=REPO)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def loading_rate(kind: str, root: Path, map_dir: Path | None, epochs: int) -> tuple[float, float]:
+    """(wall, cpu) scenes/s of DataLoader iteration with InteractionGraph, batch 32, 0 workers."""
+    import torch
+    from torch_geometric.loader import DataLoader
+
+    from proin_pyg.data import Argoverse1Dataset, Argoverse2Dataset, InteractionGraph
+
+    torch.set_num_threads(1)  # as in a DataLoader worker
+    if kind == "av1":
+        ds = Argoverse1Dataset(root, "train", map_dir=map_dir, transform=InteractionGraph(), log=False)
+    else:
+        ds = Argoverse2Dataset(root, "train", transform=InteractionGraph(), log=False)
+    loader = DataLoader(ds, batch_size=32, shuffle=True, num_workers=0)
+    for _ in loader:  # warm-up (page cache, allocator)
+        pass
+    n, start, cpu = 0, time.perf_counter(), time.process_time()
+    for _ in range(epochs):
+        for batch in loader:
+            n += batch.num_graphs
+    return n / (time.perf_counter() - start), n / (time.process_time() - cpu)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    parser.add_argument("--repeat", type=int, default=20, help="copies of each scene set")
+    parser.add_argument("--epochs", type=int, default=3, help="loading passes over the set")
+    parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
+    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        kind, root, workers, map_dir = args.child
+        child_process(kind, root, int(workers), map_dir or None)
+        return
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in ("av1", "av2"):
+            make = make_av1_root if kind == "av1" else make_av2_root
+            root = make(args.data, Path(tmp) / kind, args.repeat)
+            map_dir = args.data / "argoverse1" / "map_files" if kind == "av1" else None
+            row: dict = {"dataset": kind}
+            for workers in (1, 2):
+                stats = run_processing(kind, root, workers, map_dir)
+                row[f"e2e{workers}"] = stats["n"] / stats["wall"] / workers
+                row[f"steady{workers}"] = 1.0 / stats["median"]
+                row[f"rss{workers}"] = stats["rss_mb"]
+                row.update(n=stats["n"], bytes_mean=stats["bytes_mean"], bytes_max=stats["bytes_max"])
+            row["load_wall"], row["load_cpu"] = loading_rate(kind, root, map_dir, args.epochs)
+            rows.append(row)
+    print_table(rows)
+
+
+def print_table(rows: list[dict]) -> None:
+    head = ("data  scenes | proc/s per process: 1 worker e2e/steady | 2 workers e2e/steady | "
+            "peak RSS/worker MB (1w, 2w) | bytes/scene mean (max) | load scenes/s/worker wall (cpu)")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['dataset']:4s} {r['n']:7d} | {r['e2e1']:8.1f} / {r['steady1']:7.1f}"
+              f"{'':17s}| {r['e2e2']:7.1f} / {r['steady2']:7.1f}{'':6s}| "
+              f"{r['rss1']:8.0f}, {r['rss2']:6.0f}{'':13s}| {r['bytes_mean']:9.0f} ({r['bytes_max']:6d})"
+              f"{'':7s}| {r['load_wall']:7.0f} ({r['load_cpu']:5.0f})")
+    print("reference: LaneGCN 11.5 scenes/s, QCNet (AV2) 27.2 scenes/s processing; "
+          "targets >= 115 (AV1) / >= 136 (AV2) per process, loading >= 1000 per worker")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""Command line: ``proin`` and ``lightning`` (the same LightningCLI), plus a few tools.
+
+``proin fit|validate|test|predict -c conf/<name>.yaml`` run Lightning; the model and the data are
+chosen in the YAML by ``class_path``. ``proin synth ...`` generates scenarios in the official
+formats, ``proin plot ...`` draws predictions of a checkpoint.
+"""
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+
+from lightning.pytorch import LightningDataModule, LightningModule
+from lightning.pytorch.cli import LightningCLI
+
+
+class ProInCLI(LightningCLI):
+    """LightningCLI with the model and the data module chosen by ``class_path``."""
+
+
+def _synth(argv: Sequence[str]) -> int:
+    from proin_pyg.data.synthetic.cli import main_synth
+
+    return int(main_synth(list(argv)) or 0)
+
+
+def _plot(argv: Sequence[str]) -> int:
+    from proin_pyg.plot_cli import main_plot
+
+    return int(main_plot(list(argv)) or 0)
+
+
+TOOLS: dict[str, Callable[[Sequence[str]], int]] = {"synth": _synth, "plot": _plot}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``proin`` and ``lightning`` console scripts."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] in TOOLS:
+        return TOOLS[args[0]](args[1:])
+    ProInCLI(
+        LightningModule,
+        LightningDataModule,
+        subclass_mode_model=True,
+        subclass_mode_data=True,
+        save_config_kwargs={"overwrite": True},
+        args=args,
+        auto_configure_optimizers=False,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""Lightning data module over the Argoverse datasets (LightningCLI-friendly: simple init types).
+
+Example YAML (``data:`` section of a LightningCLI config)::
+
+    data:
+      class_path: proin_pyg.data.ScenarioDataModule
+      init_args:
+        dataset_class: Argoverse1Dataset
+        root: data/argoverse1
+        batch_size: 32
+        num_workers: 4
+        flip_p: 0.3
+        mask_p: 0.3
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+import lightning as L
+from torch_geometric.loader import DataLoader
+from torch_geometric.transforms import BaseTransform, Compose
+
+from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
+from .transforms import InteractionGraph, RandomFlip, RandomHistoryMask
+
+_DATASETS: dict[str, type[ScenarioDataset]] = {
+    "Argoverse1Dataset": Argoverse1Dataset, "argoverse1": Argoverse1Dataset, "av1": Argoverse1Dataset,
+    "Argoverse2Dataset": Argoverse2Dataset, "argoverse2": Argoverse2Dataset, "av2": Argoverse2Dataset,
+}
+
+
+def resolve_dataset_class(name: str) -> type[ScenarioDataset]:
+    """``Argoverse1Dataset`` / ``av1`` / ``argoverse1`` (likewise AV2) or a dotted ``module.Class``."""
+    if name in _DATASETS:
+        return _DATASETS[name]
+    module, _, attr = name.rpartition(".")
+    if not module:
+        raise ValueError(f"unknown dataset class {name!r}; use one of {sorted(_DATASETS)} "
+                         "or a dotted path module.Class")
+    cls = getattr(importlib.import_module(module), attr)
+    if not (isinstance(cls, type) and issubclass(cls, ScenarioDataset)):
+        raise TypeError(f"{name} is not a ScenarioDataset subclass")
+    return cls
+
+
+class ScenarioDataModule(L.LightningDataModule):
+    """Train / val / test / predict loaders of one Argoverse dataset.
+
+    Every split gets :class:`InteractionGraph` (interaction edges and mode nodes); the train split
+    first gets :class:`RandomFlip` (p = ``flip_p``) and :class:`RandomHistoryMask`
+    (p = ``mask_p``, first ``mask_fraction`` of the history), in that order.
+
+    Args:
+        dataset_class: ``Argoverse1Dataset`` / ``Argoverse2Dataset`` (aliases ``av1``, ``av2``) or a
+            dotted path to a :class:`ScenarioDataset` subclass.
+        root: dataset root (official layout).
+        map_dir: AV1 map folder (default ``root/map_files``); ignored for AV2.
+        batch_size: scenes per batch (all loaders).
+        num_workers: DataLoader worker processes.
+        train_split / val_split / test_split / predict_split: split folder names; None disables
+            that loader (predict defaults to the test split).
+        train_subset / val_subset / test_subset / predict_subset: use only the first n scenes.
+        dilations: lane ``pre_d`` / ``suc_d`` hops (None: the dataset's default).
+        crop: half side (m) of the scene crop box.
+        process_workers: processes used when a split is processed the first time.
+        strict: fail on the first bad input instead of skipping it.
+        delta / horizon / a2a_radius / a2l_radius / num_modes: :class:`InteractionGraph` arguments.
+        flip_p / mask_p / mask_fraction: train-only augmentation (ProIn: 0.3 / 0.3 / 0.3).
+        pin_memory / persistent_workers: DataLoader options (persistent only with workers).
+    """
+
+    def __init__(self, dataset_class: str = "Argoverse1Dataset", root: str = "data/argoverse1",
+                 map_dir: str | None = None, batch_size: int = 32, num_workers: int = 0,
+                 train_split: str | None = "train", val_split: str | None = "val",
+                 test_split: str | None = "test", predict_split: str | None = None,
+                 train_subset: int | None = None, val_subset: int | None = None,
+                 test_subset: int | None = None, predict_subset: int | None = None,
+                 dilations: list[int] | None = None, crop: float = 100.0, process_workers: int = 0,
+                 strict: bool = False, delta: float = 6.0, horizon: int = 25,
+                 a2a_radius: float = 100.0, a2l_radius: float = 7.0, num_modes: int = 6,
+                 flip_p: float = 0.3, mask_p: float = 0.3, mask_fraction: float = 0.3,
+                 pin_memory: bool = False, persistent_workers: bool = False) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.dataset_cls = resolve_dataset_class(dataset_class)
+        self.datasets: dict[str, ScenarioDataset] = {}
+
+    # ---- transforms ----------------------------------------------------------------------------
+
+    def interaction_transform(self) -> InteractionGraph:
+        hp = self.hparams
+        return InteractionGraph(delta=hp.delta, horizon=hp.horizon, a2a_radius=hp.a2a_radius,
+                                a2l_radius=hp.a2l_radius, num_modes=hp.num_modes)
+
+    def train_transform(self) -> BaseTransform:
+        hp = self.hparams
+        return Compose([RandomFlip(hp.flip_p, self.dataset_cls.lane_feature_names),
+                        RandomHistoryMask(hp.mask_p, hp.mask_fraction),
+                        self.interaction_transform()])
+
+    # ---- datasets ------------------------------------------------------------------------------
+
+    def _split(self, stage: str) -> tuple[str | None, int | None]:
+        hp = self.hparams
+        if stage == "predict":
+            return (hp.predict_split or hp.test_split), hp.predict_subset
+        return hp[f"{stage}_split"], hp[f"{stage}_subset"]
+
+    def dataset(self, stage: str) -> ScenarioDataset:
+        """The dataset of ``stage`` (train / val / test / predict), built (processed) on first use."""
+        if stage not in self.datasets:
+            split, subset = self._split(stage)
+            if split is None:
+                raise ValueError(f"no split configured for {stage}")
+            transform = self.train_transform() if stage == "train" else self.interaction_transform()
+            self.datasets[stage] = self.dataset_cls(**self._dataset_kwargs(split, subset, transform))
+        return self.datasets[stage]
+
+    def _dataset_kwargs(self, split: str, subset: int | None, transform: BaseTransform
+                        ) -> dict[str, Any]:
+        hp = self.hparams
+        kwargs: dict[str, Any] = dict(root=hp.root, split=split, transform=transform,
+                                      dilations=hp.dilations, crop=hp.crop,
+                                      num_workers=hp.process_workers, subset=subset,
+                                      strict=hp.strict)
+        if issubclass(self.dataset_cls, Argoverse1Dataset):
+            kwargs["map_dir"] = hp.map_dir
+        return kwargs
+
+    def prepare_data(self) -> None:
+        """Process every configured split once (Lightning calls this on one process only)."""
+        for stage in ("train", "val", "test"):
+            if self._split(stage)[0] is not None:
+                split, subset = self._split(stage)
+                self.dataset_cls(**self._dataset_kwargs(split, subset, None))
+
+    def setup(self, stage: str | None = None) -> None:
+        wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",),
+                  "predict": ("predict",), None: ("train", "val", "test")}[stage]
+        for name in wanted:
+            if self._split(name)[0] is not None:
+                self.dataset(name)
+
+    # ---- loaders -------------------------------------------------------------------------------
+
+    def _loader(self, stage: str, shuffle: bool) -> DataLoader:
+        hp = self.hparams
+        return DataLoader(self.dataset(stage), batch_size=hp.batch_size, shuffle=shuffle,
+                          num_workers=hp.num_workers, pin_memory=hp.pin_memory,
+                          persistent_workers=hp.persistent_workers and hp.num_workers > 0,
+                          drop_last=False)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader("predict", shuffle=False)

@@ -1,0 +1,410 @@
+"""Argoverse 1 / 2 motion-forecasting datasets over the official folder layouts.
+
+Each scenario is processed once into one compact file (:mod:`proin_pyg.data.storage`) under
+``root/processed/<split>-<hash>/``, where the hash covers every argument that changes the processed
+graph (dataset, dilations, crop, T, F, pre_transform, storage format). Processing
+
+- runs in ``num_workers`` processes (each parses a city map at most once: the readers cache maps
+  per process and pool workers live for the whole run), with a tqdm progress bar;
+- is resumable: only scenarios without a processed file (and not recorded as skipped) are built;
+- is atomic: files appear under their final name only when complete, and temporary files left
+  by a killed run are removed at the next start;
+- skips bad inputs (the builders raise :class:`ScenarioError`) unless ``strict``: they are
+  counted per reason, printed and logged, and listed in ``skipped.json`` in the processed folder.
+
+Nothing is downloaded: a missing or wrongly laid-out root raises ``FileNotFoundError`` that says
+what to download and the layout expected.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import re
+import shutil
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+from torch_geometric.data import Dataset
+from tqdm import tqdm
+
+from .av1 import load_city_map
+from .errors import ScenarioError
+from .scene import (AV1_AGENT_TYPES, AV1_LANE_FEATURES, AV2_AGENT_TYPES, AV2_LANE_FEATURES,
+                    ScenarioGraph, build_av1_scene, build_av2_scene)
+from .storage import SUFFIX, TEMP_PREFIX, atomic_write_bytes, load_scene, save_scene
+
+log = logging.getLogger(__name__)
+
+STORAGE_VERSION = 1
+SKIPPED_FILE = "skipped.json"
+ARGS_FILE = "args.json"
+
+
+# ----------------------------------------------------------------------------------------------
+# processing one scenario (module level: runs in pool workers)
+
+
+def _init_worker() -> None:
+    """Pool initializer: one torch thread per process (the pool provides the parallelism)."""
+    torch.set_num_threads(1)
+
+
+def _process_one(task: tuple[Callable[..., ScenarioGraph], str, str, dict[str, Any],
+                             Callable | None]) -> tuple[str, str | None, int, float]:
+    """Build, pre-transform and save one scenario.
+
+    Returns:
+        (raw path, problem or None when processed, bytes written, seconds).
+    """
+    build, raw, out, kwargs, pre_transform = task
+    start = time.perf_counter()
+    try:
+        data = build(raw, **kwargs)
+    except ScenarioError as exc:
+        return raw, exc.problem, 0, time.perf_counter() - start
+    if pre_transform is not None:
+        data = pre_transform(data)
+    nbytes = save_scene(data, out)
+    return raw, None, nbytes, time.perf_counter() - start
+
+
+def _reason(problem: str) -> str:
+    """A skip reason for counting: the problem with numbers and quoted values generalised."""
+    text = re.sub(r"'[^']*'|\"[^\"]*\"|\[[^\]]*\]", "...", problem)
+    return re.sub(r"\d+(\.\d+)?", "N", text)
+
+
+def _stem_key(name: str) -> tuple[int, int | str]:
+    """Numeric stems first in numeric order (AV1 ``2645.csv``), then the others by name."""
+    return (0, int(name)) if name.isdigit() else (1, name)
+
+
+# ----------------------------------------------------------------------------------------------
+# datasets
+
+
+class ScenarioDataset(Dataset):
+    """Base class: one processed file per scenario of ``root/<split>``.
+
+    Subclasses define the raw layout (:meth:`_raw_items`, :meth:`_check_layout`), the builder
+    (:meth:`_builder`) and the class attributes below.
+
+    Args:
+        root: dataset root (official layout, see the subclasses).
+        split: split folder name (``train``, ``val``, ``test``, ``forecasting_sample``, ...).
+        transform: applied to each loaded scene (e.g. :class:`~proin_pyg.data.transforms.InteractionGraph`).
+        pre_transform: applied once before saving (part of the processed-folder hash).
+        dilations: ``pre_d`` / ``suc_d`` hops (default: the class's ``default_dilations``).
+        crop: half side (m) of the square around the focal agent kept in the scene.
+        num_workers: processing processes (0: in this process).
+        subset: keep only the first ``subset`` scenarios (in sorted order).
+        strict: re-raise the first :class:`ScenarioError` instead of skipping the input.
+        force_reload: delete this configuration's processed files and rebuild them.
+        log: print progress and the skipped summary.
+    """
+
+    agent_types: ClassVar[list[str]] = []
+    lane_feature_names: ClassVar[list[str]] = []
+    num_hist: ClassVar[int] = 0
+    num_future: ClassVar[int] = 0
+    default_dilations: ClassVar[tuple[int, ...]] = (1, 2, 4)
+
+    def __init__(self, root: str | os.PathLike, split: str, transform: Callable | None = None,
+                 pre_transform: Callable | None = None, dilations: Sequence[int] | None = None,
+                 crop: float = 100.0, num_workers: int = 0, subset: int | None = None,
+                 strict: bool = False, force_reload: bool = False, log: bool = True) -> None:
+        self.split = str(split)
+        self.dilations = tuple(int(d) for d in (dilations or self.default_dilations))
+        self.crop = float(crop)
+        self.num_workers = int(num_workers)
+        self.subset = None if subset is None else int(subset)
+        self.strict = bool(strict)
+        self.skipped: dict[str, str] = {}
+        #: Filled by a run that processed something: processed, skipped, bytes, wall_s, and
+        #: task_s (per-scene seconds: build + pre_transform + save, including map loading).
+        self.processing_stats: dict[str, Any] = {}
+        root = os.fspath(root)
+        self._check_layout(Path(root))
+        super().__init__(root, transform, pre_transform, None, log=log, force_reload=force_reload)
+        self._raw = self._raw_items()
+        if self.subset is not None:
+            self._raw = self._raw[: max(self.subset, 0)]
+        self._prepare()
+        self._names = [self._name(raw) for raw in self._raw
+                       if self._name(raw) not in self.skipped]
+
+    # ---- layout (subclasses) -----------------------------------------------------------------
+
+    def _check_layout(self, root: Path) -> None:
+        raise NotImplementedError
+
+    def _raw_items(self) -> list[str]:
+        """Sorted raw inputs of the split (paths of files or scenario folders)."""
+        raise NotImplementedError
+
+    def _builder(self) -> tuple[Callable[..., ScenarioGraph], dict[str, Any]]:
+        """(scene builder, its keyword arguments besides the raw path)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _name(raw: str) -> str:
+        """Scenario name of a raw input (file stem or folder name)."""
+        return Path(raw).stem
+
+    # ---- PyG Dataset ------------------------------------------------------------------------
+
+    @property
+    def raw_dir(self) -> str:
+        return os.path.join(self.root, self.split)
+
+    @property
+    def processed_dir(self) -> str:
+        return os.path.join(self.root, "processed", f"{self.split}-{self.config_hash()}")
+
+    @property
+    def raw_file_names(self) -> list[str]:
+        return [os.path.relpath(raw, self.raw_dir) for raw in self._raw]
+
+    @property
+    def processed_file_names(self) -> list[str]:
+        return [name + SUFFIX for name in self._names]
+
+    def len(self) -> int:
+        return len(self._names)
+
+    def get(self, idx: int) -> ScenarioGraph:
+        return load_scene(os.path.join(self.processed_dir, self._names[idx] + SUFFIX), ScenarioGraph)
+
+    @property
+    def scenario_ids(self) -> list[str]:
+        """Names (AV1 CSV stems / AV2 scenario ids) of the scenes, in index order."""
+        return list(self._names)
+
+    # ---- processing ---------------------------------------------------------------------------
+
+    def config(self) -> dict[str, Any]:
+        """Everything that changes the processed graphs (hashed into the folder name)."""
+        return {"dataset": type(self).__name__, "storage": STORAGE_VERSION,
+                "dilations": list(self.dilations), "crop": self.crop, "num_hist": self.num_hist,
+                "num_future": self.num_future,
+                "pre_transform": None if self.pre_transform is None else repr(self.pre_transform)}
+
+    def config_hash(self) -> str:
+        text = json.dumps(self.config(), sort_keys=True)
+        return hashlib.sha1(text.encode()).hexdigest()[:10]
+
+    def _prepare(self) -> None:
+        """Process every raw input without a processed file (resumably, atomically)."""
+        out_dir = Path(self.processed_dir)
+        if self.force_reload and out_dir.exists():
+            shutil.rmtree(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for stale in out_dir.glob(TEMP_PREFIX + "*"):
+            stale.unlink(missing_ok=True)  # left by a killed run; never a complete file
+        self.skipped = self._read_skipped()
+        if self.strict:
+            self.skipped = {}  # retried, so that they raise
+        existing = {p.name for p in out_dir.iterdir()}
+        todo = [raw for raw in self._raw if self._name(raw) + SUFFIX not in existing
+                and self._name(raw) not in self.skipped]
+        if not todo:
+            return
+        if not (out_dir / ARGS_FILE).exists():
+            atomic_write_bytes(out_dir / ARGS_FILE, json.dumps(self.config(), indent=1).encode())
+        new_skipped = self._run(todo, out_dir)
+        if new_skipped or self.strict:
+            self.skipped.update(new_skipped)
+            self._write_skipped()
+        if new_skipped:
+            self._report(new_skipped, len(todo))
+
+    def _run(self, todo: list[str], out_dir: Path) -> dict[str, str]:
+        """Process ``todo``; returns {scenario name: problem} of the skipped ones."""
+        build, kwargs = self._builder()
+        tasks = [(build, raw, str(out_dir / (self._name(raw) + SUFFIX)), kwargs, self.pre_transform)
+                 for raw in todo]
+        skipped: dict[str, str] = {}
+        task_s: list[float] = []
+        nbytes = 0
+        start = time.perf_counter()
+        bar = tqdm(total=len(tasks), desc=f"Processing {type(self).__name__}[{self.split}]",
+                   unit="scene", disable=not self.log, file=sys.stderr)
+        try:
+            for raw, problem, size, seconds in self._results(tasks):
+                bar.update()
+                task_s.append(seconds)
+                nbytes += size
+                if problem is None:
+                    continue
+                if self.strict:
+                    raise ScenarioError(raw, problem)
+                skipped[self._name(raw)] = problem
+        finally:
+            bar.close()
+        self.processing_stats = {"processed": len(task_s) - len(skipped), "skipped": len(skipped),
+                                 "bytes": nbytes, "wall_s": time.perf_counter() - start,
+                                 "task_s": task_s}
+        return skipped
+
+    def _results(self, tasks: list[tuple]) -> Any:
+        """Iterator over :func:`_process_one` results, in a pool when ``num_workers`` > 0."""
+        if self.num_workers <= 0 or len(tasks) == 1:
+            return map(_process_one, tasks)
+        if _START_METHOD == "fork" and len(tasks) >= 8 * self.num_workers:
+            self._warm_caches()  # parsed once here, inherited by every forked worker
+        return _pool_map(tasks, self.num_workers)
+
+    def _warm_caches(self) -> None:
+        """Load shared per-process inputs (AV1 city maps) before forking workers."""
+
+    def _read_skipped(self) -> dict[str, str]:
+        path = Path(self.processed_dir) / SKIPPED_FILE
+        if not path.exists():
+            return {}
+        return dict(json.loads(path.read_text())["files"])
+
+    def _write_skipped(self) -> None:
+        counts = Counter(_reason(p) for p in self.skipped.values())
+        doc = {"count": len(self.skipped), "by_reason": dict(counts.most_common()),
+               "files": dict(sorted(self.skipped.items(), key=lambda kv: _stem_key(kv[0])))}
+        atomic_write_bytes(Path(self.processed_dir) / SKIPPED_FILE,
+                           json.dumps(doc, indent=1).encode())
+
+    def _report(self, skipped: dict[str, str], total: int) -> None:
+        counts = Counter(_reason(p) for p in skipped.values())
+        lines = [f"{type(self).__name__}[{self.split}]: skipped {len(skipped)} of {total} inputs "
+                 f"(listed in {Path(self.processed_dir) / SKIPPED_FILE}):"]
+        lines += [f"  {n:6d}  {reason}" for reason, n in counts.most_common()]
+        text = "\n".join(lines)
+        if log.hasHandlers():  # otherwise logging's last-resort handler would print it twice
+            log.warning(text)
+        if self.log:
+            print(text, file=sys.stderr)
+
+
+_START_METHOD = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+
+
+def _pool_map(tasks: list[tuple], num_workers: int) -> Any:
+    """Yield :func:`_process_one` results from a process pool (closed when exhausted)."""
+    ctx = mp.get_context(_START_METHOD)
+    chunk = max(1, min(16, len(tasks) // (4 * num_workers)))
+    with ctx.Pool(num_workers, initializer=_init_worker) as pool:
+        yield from pool.imap_unordered(_process_one, tasks, chunksize=chunk)
+
+
+_AV1_HELP = """\
+Argoverse 1.1 motion forecasting data not found: {problem}.
+Download (nothing is downloaded automatically) from https://www.argoverse.org/av1.html:
+  forecasting_train_v1.1.tar.gz, forecasting_val_v1.1.tar.gz, forecasting_test_v1.1.tar.gz
+  and hd_maps.tar.gz, and unpack them so that
+  {root}/
+    train/data/*.csv   val/data/*.csv   test_obs/data/*.csv (or the split name you pass)
+    map_files/pruned_argoverse_{{MIA_10316,PIT_10314}}_vector_map.xml, *_halluc_bbox_table.npy,
+              *_tableidx_to_laneid_map.json
+  (or pass map_dir= where map_files/ lives)."""
+
+_AV2_HELP = """\
+Argoverse 2 motion forecasting data not found: {problem}.
+Download (nothing is downloaded automatically) the Argoverse 2 Motion Forecasting Dataset from
+https://www.argoverse.org/av2.html (train.tar, val.tar, test.tar), unpacked so that
+  {root}/
+    train/<scenario_id>/scenario_<scenario_id>.parquet
+    train/<scenario_id>/log_map_archive_<scenario_id>.json
+    val/...   test/..."""
+
+
+class Argoverse1Dataset(ScenarioDataset):
+    """Argoverse 1.1 motion forecasting: ``root/<split>/data/*.csv`` + ``map_dir``.
+
+    CSVs are sorted numerically by stem; maps default to ``root/map_files``. T = 20, F = 30.
+    """
+
+    agent_types = list(AV1_AGENT_TYPES)
+    lane_feature_names = list(AV1_LANE_FEATURES)
+    num_hist = 20
+    num_future = 30
+    default_dilations = (1, 2, 4)
+
+    def __init__(self, root: str | os.PathLike, split: str, map_dir: str | os.PathLike | None = None,
+                 transform: Callable | None = None, pre_transform: Callable | None = None,
+                 dilations: Sequence[int] | None = None, crop: float = 100.0, num_workers: int = 0,
+                 subset: int | None = None, strict: bool = False, force_reload: bool = False,
+                 log: bool = True) -> None:
+        self.map_dir = os.fspath(map_dir) if map_dir is not None else os.path.join(root, "map_files")
+        super().__init__(root, split, transform, pre_transform, dilations, crop, num_workers,
+                         subset, strict, force_reload, log)
+
+    @property
+    def raw_dir(self) -> str:
+        return os.path.join(self.root, self.split, "data")
+
+    def _check_layout(self, root: Path) -> None:
+        def fail(problem: str) -> None:
+            raise FileNotFoundError(_AV1_HELP.format(problem=problem, root=root))
+        data = root / self.split / "data"
+        if not root.is_dir():
+            fail(f"root {root} does not exist")
+        if not data.is_dir():
+            fail(f"{data} does not exist")
+        if not any(data.glob("*.csv")):
+            fail(f"{data} has no .csv files")
+        maps = Path(self.map_dir)
+        if not maps.is_dir() or not any(maps.glob("*_vector_map.xml")):
+            fail(f"no *_vector_map.xml in map folder {maps}")
+
+    def _raw_items(self) -> list[str]:
+        files = sorted(Path(self.raw_dir).glob("*.csv"), key=lambda p: _stem_key(p.stem))
+        return [str(p) for p in files]
+
+    def _warm_caches(self) -> None:
+        for path in sorted(Path(self.map_dir).glob("pruned_argoverse_*_vector_map.xml")):
+            try:
+                load_city_map(self.map_dir, path.name.split("_")[2])
+            except ScenarioError:
+                pass  # reported per scenario by the workers
+
+    def _builder(self) -> tuple[Callable[..., ScenarioGraph], dict[str, Any]]:
+        return build_av1_scene, {"map_dir": self.map_dir, "num_hist": self.num_hist,
+                                 "num_future": self.num_future, "crop": self.crop,
+                                 "dilations": self.dilations}
+
+
+class Argoverse2Dataset(ScenarioDataset):
+    """Argoverse 2 motion forecasting: ``root/<split>/<scenario_id>/`` folders (T = 50, F = 60)."""
+
+    agent_types = list(AV2_AGENT_TYPES)
+    lane_feature_names = list(AV2_LANE_FEATURES)
+    num_hist = 50
+    num_future = 60
+    default_dilations = (1, 2, 4, 8)
+
+    @staticmethod
+    def _name(raw: str) -> str:
+        return Path(raw).name
+
+    def _check_layout(self, root: Path) -> None:
+        def fail(problem: str) -> None:
+            raise FileNotFoundError(_AV2_HELP.format(problem=problem, root=root))
+        split = root / self.split
+        if not root.is_dir():
+            fail(f"root {root} does not exist")
+        if not split.is_dir():
+            fail(f"{split} does not exist")
+        if not any(split.glob("*/scenario_*.parquet")):
+            fail(f"no <scenario_id>/scenario_*.parquet under {split}")
+
+    def _raw_items(self) -> list[str]:
+        return [str(p) for p in sorted(Path(self.raw_dir).iterdir()) if p.is_dir()]
+
+    def _builder(self) -> tuple[Callable[..., ScenarioGraph], dict[str, Any]]:
+        return build_av2_scene, {"num_hist": self.num_hist, "num_future": self.num_future,
+                                 "crop": self.crop, "dilations": self.dilations}

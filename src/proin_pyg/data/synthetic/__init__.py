@@ -1,0 +1,153 @@
+"""Synthetic Argoverse-format scenarios: procedurally generated roads and rule-based traffic.
+
+``generate("av1" | "av2", out_dir, num_scenes, seed)`` writes the official folder layouts, read by
+the same readers as real data:
+
+* AV1: ``out_dir/{train,val,test_obs}/data/<seq>.csv`` and ``out_dir/map_files/`` holding one
+  shared synthetic city (code ``SYN``, id 10000);
+* AV2: ``out_dir/{train,val,test}/<uuid>/scenario_<uuid>.parquet`` + ``log_map_archive_<uuid>.json``
+  (a local crop of a generated city per scenario).
+
+Each scene draws from its own ``numpy`` generator seeded with ``(seed, format, scene index)``, so
+scenes can be produced in any order or in parallel and the bytes depend only on the arguments.
+Test splits hold only the observed steps.
+"""
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable, Mapping
+from concurrent.futures import ProcessPoolExecutor
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from . import av1_writer, av2_writer
+from .roads import RoadNetwork, build_grid_network
+from .scene import SceneSpec, approach_lanes, simulate_scene
+
+__all__ = ["generate", "split_counts", "FORMATS"]
+
+FORMATS = ("av1", "av2")
+DEFAULT_SPLITS: Mapping[str, float] = {"train": 0.8, "val": 0.1, "test": 0.1}
+_FORMAT_CODE = {"av1": 1, "av2": 2}
+_CITY_STREAM = 2**31
+
+
+def _folder(fmt: str, split: str) -> str:
+    return "test_obs" if (fmt == "av1" and split == "test") else split
+
+
+def _spec(fmt: str) -> SceneSpec:
+    if fmt == "av1":
+        return SceneSpec(num_hist=20, num_future=30, agents=(20, 75))
+    return SceneSpec(num_hist=50, num_future=60, agents=(15, 60), vulnerable=True,
+                     view_radius=av2_writer.MAP_RADIUS - 5.0)
+
+
+@lru_cache(maxsize=4)
+def _network(fmt: str, seed: int, grid: int) -> tuple[RoadNetwork, np.ndarray]:
+    """The city of a dataset (cached per process) and its focal-agent approach lanes."""
+    rng = np.random.default_rng([seed, _FORMAT_CODE[fmt], _CITY_STREAM])
+    origin = (float(rng.uniform(300.0, 3000.0)), float(rng.uniform(300.0, 3000.0)))
+    rotation = 0.0 if fmt == "av1" else float(rng.uniform(-np.pi, np.pi))
+    net = build_grid_network(rng, grid, grid, origin=origin, rotation=rotation)
+    return net, approach_lanes(net, 150.0)
+
+
+def split_counts(num_scenes: int, splits: Mapping[str, float]) -> dict[str, int]:
+    """Distribute ``num_scenes`` over splits by fraction (largest remainder, order kept)."""
+    total = sum(splits.values())
+    raw = {k: num_scenes * v / total for k, v in splits.items()}
+    counts = {k: int(np.floor(v)) for k, v in raw.items()}
+    rest = num_scenes - sum(counts.values())
+    for k in sorted(raw, key=lambda k: counts[k] - raw[k])[:rest]:
+        counts[k] += 1
+    return counts
+
+
+def _scene_rng(fmt: str, seed: int, index: int) -> np.random.Generator:
+    return np.random.default_rng([seed, _FORMAT_CODE[fmt], index])
+
+
+def _write_one(job: tuple[str, str, int, int, str, str]) -> str:
+    """Generate and write scene ``index`` (a top-level function so worker processes can run it)."""
+    fmt, out_dir, seed, grid, split, index_s = job
+    index = int(index_s)
+    net, approaches = _network(fmt, seed, grid)
+    spec = _spec(fmt)
+    rng = _scene_rng(fmt, seed, index)
+    scene = simulate_scene(net, rng, spec, approaches)
+    steps = spec.num_hist if split == "test" else spec.num_steps
+    root = Path(out_dir) / _folder(fmt, split)
+    if fmt == "av1":
+        path = root / "data" / f"{index + 1}.csv"
+        av1_writer.write_scene(scene, path, rng, steps)
+        return str(path)
+    scenario_id = str(uuid.UUID(bytes=rng.bytes(16), version=4))
+    ids = np.arange(len(net.lanes)) + 10_000_000 * (1 + seed % 97)
+    av2_writer.write_scenario(scene, net, root / scenario_id, scenario_id, spec.num_hist, steps, ids, rng)
+    return str(root / scenario_id)
+
+
+def generate(
+    format: str,
+    out_dir: str | Path,
+    num_scenes: int,
+    seed: int = 0,
+    splits: Mapping[str, float] | None = None,
+    workers: int = 1,
+    city_grid: int = 14,
+    progress: Callable[[int], None] | None = None,
+) -> list[Path]:
+    """Generate ``num_scenes`` scenarios in the official layout of ``format``.
+
+    Args:
+        format: ``"av1"`` or ``"av2"``.
+        out_dir: dataset root (created if missing).
+        num_scenes: total number of scenes, spread over ``splits``.
+        seed: dataset seed; the same arguments give identical files.
+        splits: split name -> fraction, names among ``train``, ``val``, ``test`` (AV1 writes
+            ``test`` as ``test_obs``). Default 0.8 / 0.1 / 0.1.
+        workers: processes to use (1 = in this process). Output does not depend on it.
+        city_grid: junctions per side of the generated city grid.
+        progress: called with the number of scenes finished after each scene.
+
+    Returns:
+        Paths of the written scenes (AV1 CSV files, AV2 scenario folders), in scene order.
+    """
+    if format not in FORMATS:
+        raise ValueError(f"format must be one of {FORMATS}, got {format!r}")
+    splits = dict(DEFAULT_SPLITS if splits is None else splits)
+    unknown = set(splits) - {"train", "val", "test"}
+    if unknown:
+        raise ValueError(f"unknown splits {sorted(unknown)}; use train, val, test")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if format == "av1":
+        av1_writer.write_map(_network(format, seed, city_grid)[0], out / "map_files")
+    jobs, index = [], 0
+    for split, count in split_counts(num_scenes, splits).items():
+        (out / _folder(format, split) / ("data" if format == "av1" else "")).mkdir(parents=True, exist_ok=True)
+        for _ in range(count):
+            jobs.append((format, str(out), seed, city_grid, split, str(index)))
+            index += 1
+    return [Path(p) for p in _run(jobs, workers, progress)]
+
+
+def _run(jobs: list[tuple[str, str, int, int, str, str]], workers: int,
+         progress: Callable[[int], None] | None) -> list[str]:
+    results = []
+    if workers <= 1:
+        mapped = map(_write_one, jobs)
+        for done, path in enumerate(mapped, 1):
+            results.append(path)
+            if progress:
+                progress(done)
+        return results
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for done, path in enumerate(pool.map(_write_one, jobs, chunksize=8), 1):
+            results.append(path)
+            if progress:
+                progress(done)
+    return results

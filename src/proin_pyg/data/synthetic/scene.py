@@ -1,0 +1,311 @@
+"""Compose one scenario: focal vehicle, AV, traffic, parked cars and (AV2) vulnerable road users."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import lfilter
+
+from .roads import RoadNetwork
+from .traffic import DriverParams, Route, TrafficSim, make_route, walk_lanes
+
+FOCAL_TURN_WEIGHTS = {"NONE": 0.35, "LEFT": 0.325, "RIGHT": 0.325}
+SIM_STRIDE = 3  # IDM runs at dt * SIM_STRIDE; arc lengths are interpolated to the 10 Hz grid
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """What a scenario looks like.
+
+    Attributes:
+        num_hist / num_future: observed and predicted steps (AV1 20/30, AV2 50/60).
+        agents: inclusive range of vehicles (moving + parked) to spawn.
+        vulnerable: also spawn pedestrians, cyclists, buses and static objects (AV2).
+        dt: step length in seconds.
+        warmup: steps simulated before the first recorded step.
+        spawn_radius: vehicles spawn on lanes within this distance of the focal agent.
+        view_radius: if set, tracks are only observed within this distance of the focal agent's
+            last observed position (AV2: the local map covers that disc).
+    """
+
+    num_hist: int
+    num_future: int
+    agents: tuple[int, int] = (10, 60)
+    vulnerable: bool = False
+    dt: float = 0.1
+    warmup: int = 20
+    spawn_radius: float = 90.0
+    view_radius: float | None = None
+
+    @property
+    def num_steps(self) -> int:
+        return self.num_hist + self.num_future
+
+
+@dataclass
+class AgentTrack:
+    """One simulated track on the scenario's step grid (recorded steps only)."""
+
+    kind: str
+    positions: np.ndarray
+    headings: np.ndarray
+    velocities: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass
+class Scene:
+    """Simulated tracks; ``focal`` and ``av`` index into ``tracks``."""
+
+    tracks: list[AgentTrack]
+    focal: int
+    av: int
+
+
+@dataclass
+class _Vehicle:
+    kind: str
+    route: Route
+    s: float
+    v: float
+    v0: float
+    length: float
+
+
+def approach_lanes(net: RoadNetwork, margin: float) -> np.ndarray:
+    """Lanes ending at a junction with 3+ arms, at least ``margin`` m inside the network's bbox."""
+    lo, hi = net.points.min(axis=0) + margin, net.points.max(axis=0) - margin
+    out = []
+    for lane in net.lanes:
+        if lane.node < 0 or lane.is_intersection or len(net.junctions[lane.node].arms) < 3:
+            continue
+        end = lane.centerline[-1]
+        if np.all(end > lo) and np.all(end < hi):
+            out.append(lane.index)
+    return np.array(out, dtype=int)
+
+
+def _spawn_focal(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, approaches: np.ndarray) -> _Vehicle:
+    """A vehicle on an approach lane that reaches the junction during the recorded window."""
+    lane = int(rng.choice(approaches))
+    v0 = float(rng.uniform(9.0, 15.0))
+    v = v0 * float(rng.uniform(0.6, 1.0))
+    horizon = spec.num_steps * spec.dt
+    needed = float(rng.uniform(0.05, 0.7)) * v * horizon + v * spec.warmup * spec.dt
+    chain = [lane]
+    while net.lengths[chain].sum() < needed + 1.0 and net.lanes[chain[0]].predecessors:
+        preds = net.lanes[chain[0]].predecessors
+        chain.insert(0, preds[int(rng.integers(len(preds)))])
+    lanes, _ = walk_lanes(net, chain, needed + 1.5 * v0 * horizon + 60.0, rng, FOCAL_TURN_WEIGHTS)
+    route = make_route(net, lanes, None, rng)
+    s = max(0.0, float(net.lengths[chain].sum()) - needed)
+    return _Vehicle("vehicle", route, s, v, v0, float(rng.uniform(4.2, 5.0)))
+
+
+def _free(xy: np.ndarray, taken: list[np.ndarray], min_dist: float) -> bool:
+    """Whether ``xy`` is at least ``min_dist`` m from every point in ``taken``."""
+    d2 = np.sum((np.asarray(taken) - xy) ** 2, axis=1)
+    return bool(d2.min() >= min_dist * min_dist)
+
+
+def _spawn_mover(
+    net: RoadNetwork, rng: np.random.Generator, lanes: np.ndarray, horizon: float, kind: str,
+    taken: list[np.ndarray],
+) -> _Vehicle | None:
+    """A moving road user on a random lane of ``lanes``, or None if the spot is occupied."""
+    lane = int(lanes[rng.integers(len(lanes))])
+    u = float(rng.random())
+    line = net.lanes[lane].centerline
+    k = int(u * (len(line) - 1))
+    if not _free(line[k], taken, 8.0):
+        return None
+    s = u * float(net.lengths[lane])
+    if kind == "cyclist":
+        v0, length = float(rng.uniform(4.0, 7.0)), 1.8
+    elif kind == "bus":
+        v0, length = float(rng.uniform(7.0, 11.0)), 12.0
+    else:
+        v0, length = float(rng.uniform(11.0, 19.0)), float(rng.uniform(4.0, 5.2))
+    lc = float(rng.uniform(5.0, 40.0)) if (kind == "vehicle" and rng.random() < 0.2) else None
+    chain, lc_index = walk_lanes(net, [lane], s + 1.2 * v0 * horizon + 40.0, rng, lane_change_after=lc)
+    route = make_route(net, chain, lc_index, rng)
+    if kind == "cyclist":
+        route.lateral = float(rng.uniform(0.8, 1.2))
+    v = v0 * float(rng.uniform(0.3, 1.0)) if rng.random() < 0.85 else 0.0
+    return _Vehicle(kind, route, s, v, v0, length)
+
+
+def _vehicle_params(vehicles: list[_Vehicle], rng: np.random.Generator) -> DriverParams:
+    n = len(vehicles)
+    return DriverParams(
+        v0=np.array([veh.v0 for veh in vehicles]),
+        a_max=rng.uniform(1.2, 2.2, size=n),
+        headway=rng.uniform(1.0, 1.8, size=n),
+        s0=rng.uniform(2.0, 3.0, size=n),
+        length=np.array([veh.length for veh in vehicles]),
+    )
+
+
+def _simulate(net: RoadNetwork, vehicles: list[_Vehicle], spec: SceneSpec, rng: np.random.Generator) -> np.ndarray:
+    """Run IDM; returns arc lengths [steps, N] of the recorded steps."""
+    params = _vehicle_params(vehicles, rng)
+    sim = TrafficSim(net, [veh.route for veh in vehicles], params)
+    s = np.array([veh.s for veh in vehicles])
+    v = np.array([veh.v for veh in vehicles])
+    gap, _ = sim.leader_gaps(s, v)
+    v = np.minimum(v, np.maximum(gap - params.s0, 0.0) / params.headway)
+    t0 = float(rng.uniform(0.0, 120.0))
+    total = spec.warmup + spec.num_steps
+    coarse = (total + SIM_STRIDE - 1) // SIM_STRIDE + 1
+    s_hist, _ = sim.run(s, v, t0, coarse, spec.dt * SIM_STRIDE)
+    t_fine = np.arange(spec.warmup, total) / SIM_STRIDE
+    t_coarse = np.arange(coarse)
+    return np.stack([np.interp(t_fine, t_coarse, s_hist[:, i]) for i in range(len(vehicles))], axis=1)
+
+
+def _add_noise(tracks: list[AgentTrack], rng: np.random.Generator) -> None:
+    """Tracker-like position noise: AR(1) (rho 0.7), std 3 cm (5 cm for pedestrians)."""
+    rho = 0.7
+    sigma = np.array([0.05 if tr.kind == "pedestrian" else 0.03 for tr in tracks])
+    steps = len(tracks[0].positions)
+    e = rng.normal(0.0, 1.0, size=(steps, len(tracks), 2)) * sigma[None, :, None]
+    e[1:] *= np.sqrt(1 - rho * rho)
+    noise = lfilter([1.0], [1.0, -rho], e, axis=0)
+    for i, tr in enumerate(tracks):
+        tr.positions = tr.positions + noise[:, i]
+
+
+def _route_track(veh: _Vehicle, s: np.ndarray, dt: float, rng: np.random.Generator) -> AgentTrack:
+    clean = veh.route.position(s)
+    vel = np.gradient(clean, dt, axis=0)
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    tangent = veh.route.tangent(s)
+    heading = np.where(speed > 0.5, np.arctan2(vel[:, 1], vel[:, 0]), np.arctan2(tangent[:, 1], tangent[:, 0]))
+    return AgentTrack(veh.kind, clean, heading + rng.normal(0, 0.01, len(s)), vel + rng.normal(0, 0.03, vel.shape),
+                      np.ones(len(s), bool))
+
+
+def _static_track(kind: str, xy: np.ndarray, heading: float, steps: int, rng: np.random.Generator) -> AgentTrack:
+    return AgentTrack(kind, np.tile(xy, (steps, 1)), np.full(steps, heading) + rng.normal(0, 0.01, steps),
+                      rng.normal(0.0, 0.02, (steps, 2)), np.ones(steps, bool))
+
+
+def _kerb_point(net: RoadNetwork, lane: int, rng: np.random.Generator, offset: float) -> tuple[np.ndarray, float]:
+    """A point ``offset`` m right of a lane centerline, and the lane heading there."""
+    line = net.lanes[lane].centerline
+    k = int(rng.integers(len(line) - 1))
+    u = float(rng.random())
+    d = line[k + 1] - line[k]
+    d = d / np.hypot(d[0], d[1])
+    xy = line[k] + u * (line[k + 1] - line[k]) + offset * np.array([d[1], -d[0]])
+    return xy, float(np.arctan2(d[1], d[0]))
+
+
+def _pedestrian(net: RoadNetwork, lane: int, steps: int, dt: float, rng: np.random.Generator) -> AgentTrack:
+    xy, heading = _kerb_point(net, lane, rng, float(rng.uniform(4.0, 5.5)))
+    if rng.random() < 0.5:
+        heading += np.pi
+    speed = 0.0 if rng.random() < 0.25 else float(rng.uniform(0.8, 1.6))
+    direction = np.array([np.cos(heading), np.sin(heading)])
+    t = np.arange(steps) * dt
+    pos = xy + (speed * t)[:, None] * direction
+    vel = np.tile(speed * direction, (steps, 1)) + rng.normal(0, 0.05, (steps, 2))
+    return AgentTrack("pedestrian", pos, np.full(steps, heading), vel, np.ones(steps, bool))
+
+
+def _outer_road_lanes(net: RoadNetwork, lanes: np.ndarray) -> np.ndarray:
+    return np.array([l for l in lanes if net.lanes[l].right is None and not net.lanes[l].is_intersection], int)
+
+
+def _longest_run(mask: np.ndarray) -> tuple[int, int]:
+    """[lo, hi) of the longest run of True in a non-empty-True boolean mask."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    best = int(np.argmax(ends - starts))
+    return int(starts[best]), int(ends[best])
+
+
+def _limit_visibility(tracks: list[AgentTrack], av: int, keep: set[int], rng: np.random.Generator,
+                      view: tuple[np.ndarray, float] | None) -> None:
+    """Sensor range around the AV (and the ``view`` disc), then random late starts / early ends.
+
+    Each track keeps one contiguous run of observed steps.
+    """
+    steps = len(tracks[av].valid)
+    for i, tr in enumerate(tracks):
+        if i in keep:
+            continue
+        d = tr.positions - tracks[av].positions
+        near = (d[:, 0] ** 2 + d[:, 1] ** 2) <= rng.uniform(70.0, 130.0) ** 2
+        if view is not None:
+            d = tr.positions - view[0]
+            near &= (d[:, 0] ** 2 + d[:, 1] ** 2) <= view[1] ** 2
+        tr.valid[:] = False
+        if not near.any():
+            continue
+        lo, hi = _longest_run(near)
+        if rng.random() < 0.2:
+            lo = min(hi - 1, lo + int(rng.integers(1, steps // 2)))
+        if rng.random() < 0.2:
+            hi = max(lo + 1, hi - int(rng.integers(1, steps // 2)))
+        tr.valid[lo:hi] = True
+
+
+def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, approaches: np.ndarray) -> Scene | None:
+    steps, horizon = spec.num_steps, spec.num_steps * spec.dt
+    focal = _spawn_focal(net, rng, spec, approaches)
+    centre = focal.route.position(np.array([focal.s]))[0]
+    near = net.lanes_near(centre, spec.spawn_radius)
+    road = np.array([l for l in near if not net.lanes[l].is_intersection], int)
+    near_av = np.array([l for l in net.lanes_near(centre, 35.0) if not net.lanes[l].is_intersection], int)
+    vehicles, taken = [focal], [centre]
+    n_total = int(rng.integers(spec.agents[0], spec.agents[1] + 1))
+    n_parked = int(round(n_total * rng.uniform(0.3, 0.6)))
+    kinds = ["vehicle"] * (n_total - n_parked)
+    if spec.vulnerable:
+        kinds = ["bus" if rng.random() < 0.05 else k for k in kinds] + ["cyclist"] * int(rng.integers(0, 4))
+    for attempt, kind in enumerate(["vehicle"] + kinds):
+        pool = near_av if (attempt == 0 and len(near_av)) else road
+        for _ in range(6):
+            veh = _spawn_mover(net, rng, pool, horizon, kind, taken)
+            if veh is None:
+                continue
+            xy = veh.route.position(np.array([veh.s]))[0]
+            if _free(xy, taken, 8.0):
+                vehicles.append(veh)
+                taken.append(xy)
+                break
+        if attempt == 0 and len(vehicles) == 1:
+            return None
+    s_hist = _simulate(net, vehicles, spec, rng)
+    tracks = [_route_track(veh, s_hist[:, i], spec.dt, rng) for i, veh in enumerate(vehicles)]
+    disp = np.linalg.norm(tracks[0].positions[-1] - tracks[0].positions[0])
+    if disp < 5.0:
+        return None
+    outer = _outer_road_lanes(net, road)
+    extras = [("vehicle", n_parked, 2.8)]
+    if spec.vulnerable:
+        extras += [("static", int(rng.integers(0, 12)), 5.0), ("pedestrian", int(rng.integers(0, 30)), 0.0)]
+    for kind, count, offset in extras:
+        for _ in range(count if len(outer) else 0):
+            lane = int(rng.choice(outer))
+            if kind == "pedestrian":
+                tracks.append(_pedestrian(net, lane, steps, spec.dt, rng))
+                continue
+            xy, heading = _kerb_point(net, lane, rng, offset + float(rng.uniform(-0.2, 0.2)))
+            if _free(xy, taken, 6.0):
+                taken.append(xy)
+                tracks.append(_static_track(kind, xy, heading, steps, rng))
+    _add_noise(tracks, rng)
+    view = None if spec.view_radius is None else (tracks[0].positions[spec.num_hist - 1], spec.view_radius)
+    _limit_visibility(tracks, 1, {0, 1}, rng, view)
+    return Scene(tracks=tracks, focal=0, av=1)
+
+
+def simulate_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, approaches: np.ndarray) -> Scene:
+    """Simulate one scenario on ``net``; retries until the focal vehicle moves at least 5 m."""
+    for _ in range(20):
+        scene = _try_scene(net, rng, spec, approaches)
+        if scene is not None:
+            return scene
+    raise RuntimeError("could not place a moving focal vehicle")

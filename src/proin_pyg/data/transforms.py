@@ -1,0 +1,389 @@
+"""Per-sample transforms on a scenario graph (see ``docs/schema.md``).
+
+Interaction edges are built here rather than stored, so that radii change without reprocessing.
+Every edge type added here carries ``edge_attr`` float32 [E, 2] = source position − target position.
+
+Order (what :class:`proin_pyg.data.ScenarioDataModule` uses)::
+
+    train:       RandomFlip -> RandomHistoryMask -> InteractionGraph
+    val / test:  InteractionGraph
+
+The flip must come before the interaction edges (it would otherwise have to flip their
+``edge_attr`` too; it does, so a wrong order is still geometrically consistent, but the lane→mode
+edges copied before the flip would not be). The random transforms draw from ``torch.rand`` so that
+``lightning.seed_everything`` (and the DataLoader's per-worker seeding) controls them.
+
+All transforms are vectorised (no Python loop over agents or lanes) and never mutate their input:
+PyG's ``BaseTransform.__call__`` hands ``forward`` a shallow copy, and tensors are replaced, never
+written in place.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch_geometric.data import HeteroData
+from torch_geometric.transforms import BaseTransform
+
+LANE_TO_AGENT = ("lane", "to", "agent")
+AGENT_TO_AGENT = ("agent", "to", "agent")
+AGENT_TO_LANE = ("agent", "to", "lane")
+LANE_TO_MODE = ("lane", "to", "mode")
+
+#: Leading geometric columns of ``data['lane'].x`` (Δx, Δy, Cx, Cy); attributes follow.
+NUM_LANE_GEOMETRY = 4
+
+
+def _radius_pairs(src_pos: np.ndarray, dst_pos: np.ndarray,
+                  radius: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs with ‖src − dst‖ ≤ radius (numpy: several times faster than torch at these sizes).
+
+    Args:
+        src_pos: [S, 2] source positions.
+        dst_pos: [D, 2] target positions (centres).
+        radius: scalar or [D] per-target radius.
+
+    Returns:
+        (src, dst) int64 [E] each, sorted by target then source.
+    """
+    dx = dst_pos[:, 0:1] - src_pos[:, 0]
+    dy = dst_pos[:, 1:2] - src_pos[:, 1]
+    dist2 = dx * dx
+    dist2 += dy * dy  # [D, S]
+    limit = np.square(radius)[:, None] if isinstance(radius, np.ndarray) else radius * radius
+    flat = np.flatnonzero(dist2 <= limit)
+    dst, src = np.divmod(flat, src_pos.shape[0])
+    return src, dst
+
+
+def _set_edges(data: HeteroData, edge_type: tuple[str, str, str], src: np.ndarray, dst: np.ndarray,
+               src_pos: np.ndarray, dst_pos: np.ndarray) -> None:
+    """Store ``edge_index`` [2, E] and ``edge_attr`` = src_pos[src] − dst_pos[dst] (float32 [E, 2])."""
+    store = data[edge_type]
+    store.edge_index = torch.from_numpy(np.stack([src, dst]).astype(np.int64, copy=False))
+    attr = src_pos[src] - dst_pos[dst]
+    store.edge_attr = torch.from_numpy(attr.astype(np.float32, copy=False))
+
+
+def _np(t: Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy()
+
+
+def add_lane_agent_edges(data: HeteroData, delta: float, horizon: int) -> None:
+    """In place: ('lane', 'to', 'agent') by the ProIn dynamic range (§III-D).
+
+    Agent i sees lane node j when ‖pos_j − (p_i(T) + D_i)‖ ≤ ‖D_i‖ + δ with
+    D_i = horizon · (p_i(T) − p_i(T−1)) = horizon · x[i, -1, :2], zero when step T−1 or T is
+    missing (the schema already zeroes that displacement; the valid flags are checked again).
+    Edges are sorted by agent, then lane.
+    """
+    agent, lane = data["agent"], data["lane"]
+    x = _np(agent.x)
+    agent_pos, lane_pos = _np(agent.pos), _np(lane.pos)
+    known = x[:, -1, 2:3] * x[:, -2, 2:3] if x.shape[1] > 1 else x[:, -1, 2:3] * 0
+    shift = x[:, -1, :2] * (known * float(horizon))  # D [N, 2]
+    radius = np.sqrt((shift * shift).sum(1)) + float(delta)  # [N]
+    src, dst = _radius_pairs(lane_pos, agent_pos + shift, radius)
+    _set_edges(data, LANE_TO_AGENT, src, dst, lane_pos, agent_pos)
+
+
+def add_agent_agent_edges(data: HeteroData, radius: float) -> None:
+    """In place: ('agent', 'to', 'agent') between distinct agents within ``radius`` m.
+
+    Edges are sorted by target, then source.
+    """
+    pos = _np(data["agent"].pos)
+    src, dst = _radius_pairs(pos, pos, float(radius))
+    keep = src != dst
+    _set_edges(data, AGENT_TO_AGENT, src[keep], dst[keep], pos, pos)
+
+
+def add_agent_lane_edges(data: HeteroData, radius: float) -> None:
+    """In place: ('agent', 'to', 'lane') from agents within ``radius`` m of a lane node.
+
+    Edges are sorted by agent (source), then lane.
+    """
+    agent_pos, lane_pos = _np(data["agent"].pos), _np(data["lane"].pos)
+    lane, agent = _radius_pairs(lane_pos, agent_pos, float(radius))
+    _set_edges(data, AGENT_TO_LANE, agent, lane, agent_pos, lane_pos)
+
+
+def add_mode_nodes(data: HeteroData, num_modes: int) -> None:
+    """In place: ``data['mode']`` (agent-major, node i·K + k) and ('lane', 'to', 'mode').
+
+    Every lane→agent edge (j → i) is repeated for k = 0..K−1 as j → i·K + k (edge-major: the K
+    copies of an edge are consecutive), with the same ``edge_attr``; requires
+    ('lane', 'to', 'agent') (raises ``KeyError`` otherwise).
+    """
+    if LANE_TO_AGENT not in data.edge_types:
+        raise KeyError("AddModeNodes needs ('lane', 'to', 'agent') edges: apply AddLaneAgentEdges first")
+    k = int(num_modes)
+    n = data["agent"].num_nodes
+    nodes = np.arange(n * k)
+    mode = data["mode"]
+    mode.agent_index = torch.from_numpy(nodes // k)
+    mode.mode_index = torch.from_numpy(nodes % k)
+    mode.num_nodes = n * k
+    l2a = data[LANE_TO_AGENT]
+    index = _np(l2a.edge_index)
+    out = np.empty((2, index.shape[1], k), dtype=np.int64)
+    out[0] = index[0][:, None]
+    out[1] = index[1][:, None] * k + np.arange(k)
+    store = data[LANE_TO_MODE]
+    store.edge_index = torch.from_numpy(out.reshape(2, -1))
+    store.edge_attr = torch.from_numpy(_repeat_rows(_np(l2a.edge_attr), k))
+
+
+def _repeat_rows(attr: np.ndarray, k: int) -> np.ndarray:
+    """Each row of ``attr`` [E, C] repeated ``k`` times in place -> [E·k, C]."""
+    if attr.dtype == np.float32 and attr.ndim == 2 and attr.shape[1] == 2 \
+            and attr.flags.c_contiguous:
+        # A (float32, float32) row is one 8-byte element: copying those is several times faster.
+        packed = attr.view(np.int64)[:, 0]
+        return np.repeat(packed, k).view(np.float32).reshape(-1, 2)
+    return np.repeat(attr, k, axis=0)
+
+
+def pin_num_nodes(data: HeteroData) -> None:
+    """In place: set ``num_nodes`` of the agent and lane stores explicitly.
+
+    PyG infers a store's node count by scanning its attributes, once per edge type and scene
+    during collation; an explicit ``num_nodes`` makes batching roughly a third faster.
+    """
+    for node_type in ("agent", "lane"):
+        store = data[node_type]
+        if "num_nodes" not in store:
+            store.num_nodes = store.num_nodes
+
+
+class AddLaneAgentEdges(BaseTransform):
+    """('lane', 'to', 'agent') within the dynamic range: centre p(T) + D, radius ‖D‖ + δ.
+
+    ``delta`` defaults to 6 m, LaneGCN's fixed map-to-actor distance, so that a stationary agent
+    (D = 0) sees exactly the lanes LaneGCN's M2A would; ``horizon`` = 25 steps (ProIn §III-D).
+    """
+
+    def __init__(self, delta: float = 6.0, horizon: int = 25) -> None:
+        self.delta = float(delta)
+        self.horizon = int(horizon)
+
+    def forward(self, data: HeteroData) -> HeteroData:
+        add_lane_agent_edges(data, self.delta, self.horizon)
+        return data
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(delta={self.delta}, horizon={self.horizon})"
+
+
+class AddAgentAgentEdges(BaseTransform):
+    """('agent', 'to', 'agent') within ``radius`` m (100 m in ProIn), no self loops."""
+
+    def __init__(self, radius: float = 100.0) -> None:
+        self.radius = float(radius)
+
+    def forward(self, data: HeteroData) -> HeteroData:
+        add_agent_agent_edges(data, self.radius)
+        return data
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(radius={self.radius})"
+
+
+class AddAgentLaneEdges(BaseTransform):
+    """('agent', 'to', 'lane') within ``radius`` m (map-encoder fusion, LaneGCN's A2M range 7 m)."""
+
+    def __init__(self, radius: float = 7.0) -> None:
+        self.radius = float(radius)
+
+    def forward(self, data: HeteroData) -> HeteroData:
+        add_agent_lane_edges(data, self.radius)
+        return data
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(radius={self.radius})"
+
+
+class AddModeNodes(BaseTransform):
+    """``data['mode']`` with ``agent_index`` / ``mode_index`` [N·K] and ('lane', 'to', 'mode')."""
+
+    def __init__(self, num_modes: int = 6) -> None:
+        self.num_modes = int(num_modes)
+
+    def forward(self, data: HeteroData) -> HeteroData:
+        add_mode_nodes(data, self.num_modes)
+        return data
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(num_modes={self.num_modes})"
+
+
+class InteractionGraph(BaseTransform):
+    """All interaction edges, in schema order: lane→agent, agent→agent, agent→lane, modes."""
+
+    def __init__(self, delta: float = 6.0, horizon: int = 25, a2a_radius: float = 100.0,
+                 a2l_radius: float = 7.0, num_modes: int = 6) -> None:
+        self.delta = float(delta)
+        self.horizon = int(horizon)
+        self.a2a_radius = float(a2a_radius)
+        self.a2l_radius = float(a2l_radius)
+        self.num_modes = int(num_modes)
+
+    def forward(self, data: HeteroData) -> HeteroData:
+        pin_num_nodes(data)
+        add_lane_agent_edges(data, self.delta, self.horizon)
+        add_agent_agent_edges(data, self.a2a_radius)
+        add_agent_lane_edges(data, self.a2l_radius)
+        add_mode_nodes(data, self.num_modes)
+        return data
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(delta={self.delta}, horizon={self.horizon}, "
+                f"a2a_radius={self.a2a_radius}, a2l_radius={self.a2l_radius}, "
+                f"num_modes={self.num_modes})")
+
+
+def _swap_left_right(name: str) -> str:
+    """``turn_left`` -> ``turn_right``, ``right_mark_X`` -> ``left_mark_X``; others unchanged."""
+    if "left" in name:
+        return name.replace("left", "right")
+    if "right" in name:
+        return name.replace("right", "left")
+    return name
+
+
+def flip_permutation(lane_feature_names: Sequence[str]) -> list[int]:
+    """Column permutation of ``data['lane'].x`` [L, 4 + A] that swaps the left/right attributes.
+
+    A name with a left/right counterpart absent from ``lane_feature_names`` keeps its column.
+    """
+    names = list(lane_feature_names)
+    index = {name: i for i, name in enumerate(names)}
+    perm = [index.get(_swap_left_right(name), i) for i, name in enumerate(names)]
+    return list(range(NUM_LANE_GEOMETRY)) + [NUM_LANE_GEOMETRY + p for p in perm]
+
+
+def _negate_y(t: Tensor) -> Tensor:
+    """New tensor with the last-dimension column 1 negated (t[..., 1] -> −t[..., 1])."""
+    sign = torch.ones(t.shape[-1], dtype=t.dtype)
+    sign[1] = -1
+    return t * sign
+
+
+class RandomFlip(BaseTransform):
+    """With probability ``p``, mirror the scene about its x-axis (y -> −y).
+
+    Negates every y coordinate (agent ``x`` dy, ``pos``, ``y``; lane ``x`` Δy and Cy, ``pos``; the
+    y of any edge ``edge_attr`` [E, 2] already present), swaps the ``left`` / ``right`` lane edge
+    types and the attribute columns named ``*left*`` / ``*right*`` (``turn_left`` ↔ ``turn_right``,
+    ``left_mark_X`` ↔ ``right_mark_X``), and sets ``rotation`` to ``rotation @ diag(1, −1)`` so that
+    ``world = scene @ rotation[0].T + origin`` still holds. Applying the flip twice is the identity.
+    """
+
+    def __init__(self, p: float = 0.3, lane_feature_names: Sequence[str] = ()) -> None:
+        self.p = float(p)
+        self.lane_feature_names = list(lane_feature_names)
+        self._perm = torch.tensor(flip_permutation(self.lane_feature_names))
+
+    def forward(self, data: HeteroData) -> HeteroData:
+        if self.p <= 0 or (self.p < 1 and float(torch.rand(())) >= self.p):
+            return data
+        return flip(data, self._perm)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(p={self.p}, lane_feature_names={self.lane_feature_names})"
+
+
+def flip(data: HeteroData, perm: Tensor | None = None) -> HeteroData:
+    """Mirror a (shallow-copied) scene about its x-axis; see :class:`RandomFlip`.
+
+    Args:
+        data: the scene; its stores are modified by assignment only (no tensor is written in place).
+        perm: column permutation of ``data['lane'].x`` from :func:`flip_permutation`; None keeps
+            the attribute columns.
+    """
+    agent, lane = data["agent"], data["lane"]
+    agent.x = agent.x * torch.tensor([1.0, -1.0, 1.0], dtype=agent.x.dtype)
+    agent.pos = _negate_y(agent.pos)
+    if "y" in agent:
+        agent.y = _negate_y(agent.y)
+    x = lane.x * _lane_sign(lane.x)
+    lane.x = x if perm is None else x[:, perm]
+    lane.pos = _negate_y(lane.pos)
+    if "rotation" in data:
+        data.rotation = data.rotation * torch.tensor([1.0, -1.0], dtype=data.rotation.dtype)
+    _swap_lane_edges(data)
+    for store in data.edge_stores:
+        attr = store.get("edge_attr")
+        if isinstance(attr, Tensor) and attr.dim() == 2 and attr.size(1) == 2:
+            store.edge_attr = _negate_y(attr)
+    return data
+
+
+def _lane_sign(x: Tensor) -> Tensor:
+    """[4 + A] multiplier negating Δy (column 1) and Cy (column 3)."""
+    sign = torch.ones(x.size(1), dtype=x.dtype)
+    sign[1] = -1
+    sign[3] = -1
+    return sign
+
+
+def _swap_lane_edges(data: HeteroData) -> None:
+    """Exchange the ('lane', 'left', 'lane') and ('lane', 'right', 'lane') edge stores."""
+    left, right = ("lane", "left", "lane"), ("lane", "right", "lane")
+    has_left, has_right = left in data.edge_types, right in data.edge_types
+    left_items = dict(data[left].items()) if has_left else None
+    right_items = dict(data[right].items()) if has_right else None
+    for key, items in ((left, right_items), (right, left_items)):
+        if items is None:
+            if key in data.edge_types:
+                del data[key]
+            continue
+        store = data[key]
+        for name in list(store.keys()):
+            del store[name]
+        for name, value in items.items():
+            store[name] = value
+
+
+class RandomHistoryMask(BaseTransform):
+    """With probability ``p``, drop the first ⌊fraction · T⌋ history steps of every agent.
+
+    Those steps get valid flag 0 and displacement 0, and each agent's first remaining valid
+    displacement becomes 0 (it would touch a missing step), as the schema requires (ProIn §IV-A:
+    p = 0.3, first 30 %). Positions at T are unchanged, so the interaction edges are unaffected
+    except through D when T − 1 falls inside the mask (never for fraction < 1 − 1/T).
+    """
+
+    def __init__(self, p: float = 0.3, fraction: float = 0.3) -> None:
+        self.p = float(p)
+        self.fraction = float(fraction)
+
+    def forward(self, data: HeteroData) -> HeteroData:
+        if self.p <= 0 or (self.p < 1 and float(torch.rand(())) >= self.p):
+            return data
+        agent = data["agent"]
+        agent.x = mask_history(agent.x, int(self.fraction * agent.x.size(1)))
+        return data
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(p={self.p}, fraction={self.fraction})"
+
+
+def mask_history(x: Tensor, num_steps: int) -> Tensor:
+    """A copy of agent history ``x`` [N, T, 3] with its first ``num_steps`` steps invalid.
+
+    Returns:
+        [N, T, 3]: steps < num_steps zeroed; the first valid step of each agent gets (0, 0, 1).
+    """
+    if num_steps <= 0:
+        return x.clone()
+    out = x.clone()
+    out[:, :num_steps] = 0
+    valid = out[:, :, 2] > 0  # [N, T]
+    has_valid = valid.any(dim=1)
+    first = valid.to(torch.uint8).argmax(dim=1)
+    rows = torch.nonzero(has_valid, as_tuple=True)[0]
+    out[rows, first[rows], :2] = 0
+    return out

@@ -1,0 +1,220 @@
+"""The Lightning module: two-stage training (§III-E, §IV-A), official metrics, predictions.
+
+One run holds both stages: epochs ``[0, stage2_start_epoch)`` train with eq:L_1 + eq:cls, later
+epochs with eq:reg_s2 + eq:cls. The learning rate follows ``lr_schedule`` (piecewise constant per
+epoch, see :mod:`proin_pyg.schedule`). Checkpoints carry the epoch and the scheduler, so a resumed
+run continues in the same stage at the same learning rate.
+"""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from lightning.pytorch import LightningModule
+from torch import Tensor
+from torch_geometric.data import HeteroData
+from torchmetrics import MetricCollection
+
+from proin_pyg.checks import non_finite_inputs, scenario_names
+from proin_pyg.ensemble import ensemble_heads
+from proin_pyg.losses import ProInLoss
+from proin_pyg.metrics import BranchStats, format_branch_table, forecasting_metric_collection
+from proin_pyg.schedule import PAPER_LR_SCHEDULE, PAPER_STAGE2_START, lr_at, validate_schedule
+
+log = logging.getLogger(__name__)
+
+
+def focal_predictions(batch: HeteroData, traj: Tensor, prob: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Select the focal agent of every scene.
+
+    Args:
+        traj: [N, K, F, 2] scene-frame trajectories of all agents; prob: [N, K].
+    Returns:
+        traj [B, K, F, 2], prob [B, K], y [B, F, 2] of the B focal agents in scene order.
+    """
+    focal = batch["agent"].is_focal
+    return traj[focal], prob[focal], batch["agent"].y[focal]
+
+
+def to_world(traj: Tensor, origin: Tensor, rotation: Tensor) -> Tensor:
+    """Scene frame -> city frame: ``world = scene @ rotation.T + origin``.
+
+    Args:
+        traj: [B, ..., 2]; origin: [B, 2]; rotation: [B, 2, 2].
+    """
+    flat = traj.reshape(traj.shape[0], -1, 2)
+    world = torch.bmm(flat, rotation.transpose(1, 2)) + origin[:, None, :]
+    return world.reshape(traj.shape)
+
+
+class ProInModule(LightningModule):
+    """Trains and evaluates a :class:`proin_pyg.nn.ProIn` network.
+
+    Args:
+        model: the network (YAML: ``class_path: proin_pyg.nn.ProIn`` with its ``init_args``), or a
+            baseline such as :class:`proin_pyg.baselines.ConstantVelocity`.
+        loss: loss weights (default: the paper's ε=0.2, η=2, ζ=8, ς=4, α=1, β=0.2).
+        lr_schedule: ``[[start_epoch, lr], ...]``; default the paper's 1e-3/1e-4/1e-3/1e-4 at 0/32/34/80.
+        stage2_start_epoch: first epoch of the second stage (paper: 34).
+        supervise: ``"all"`` agents with a valid future (LaneGCN) or ``"focal"`` only.
+        weight_decay: Adam weight decay (paper: none).
+        miss_threshold: metres, for MR.
+        metrics_dir: where ``test`` writes ``test_metrics.json`` (default: the logger's folder).
+    """
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        loss: ProInLoss | None = None,
+        lr_schedule: list[list[float]] | None = None,
+        stage2_start_epoch: int = PAPER_STAGE2_START,
+        supervise: Literal["all", "focal"] = "all",
+        weight_decay: float = 0.0,
+        miss_threshold: float = 2.0,
+        metrics_dir: str | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["model", "loss"])
+        self.lr_schedule = [list(r) for r in (lr_schedule or PAPER_LR_SCHEDULE)]
+        validate_schedule(self.lr_schedule)
+        self.model = model
+        self.loss = loss if loss is not None else ProInLoss()
+        self.stage2_start_epoch = stage2_start_epoch
+        self.supervise = supervise
+        self.weight_decay = weight_decay
+        self.metrics_dir = metrics_dir
+        self.val_metrics = forecasting_metric_collection(miss_threshold=miss_threshold).clone(prefix="val_")
+        self.test_metrics = forecasting_metric_collection(miss_threshold=miss_threshold).clone(prefix="test_")
+        self.test_branches = BranchStats(num_modes=int(getattr(model, "num_modes", 6)))
+        self.skipped_batches = 0
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def stage(self) -> int:
+        """1 during the warm-up stage (eq:L_1), 2 afterwards (eq:reg_s2)."""
+        return 1 if self.current_epoch < self.stage2_start_epoch else 2
+
+    def forward(self, batch: HeteroData) -> Any:
+        return self.model(batch)
+
+    def predict_modes(self, batch: HeteroData) -> tuple[Tensor, Tensor]:
+        """K trajectories and probabilities of every agent: traj [N, K, F, 2], prob [N, K].
+
+        With several heads (self-ensemble, §IV-D) the H·K trajectories are clustered into K.
+        """
+        out = self.model(batch)
+        if out.traj.shape[0] == 1:
+            return out.traj[0], out.prob[0]
+        return ensemble_heads(out.traj, out.prob, num_modes=out.traj.shape[2])
+
+    def _bad_batch(self, batch: HeteroData, where: str) -> bool:
+        bad = non_finite_inputs(batch)
+        if bad:
+            self.skipped_batches += 1
+            log.warning(
+                "%s: skipped a batch with non-finite values in %s (scenarios %s); %d skipped so far",
+                where, ", ".join(bad), ", ".join(scenario_names(batch)), self.skipped_batches,
+            )
+        return bool(bad)
+
+    # ------------------------------------------------------------------ training
+    def training_step(self, batch: HeteroData, batch_idx: int) -> Tensor | None:
+        if self._bad_batch(batch, "train"):
+            return None
+        out = self.model(batch)
+        agent = batch["agent"]
+        mask = agent.y_valid.any(dim=1)
+        if self.supervise == "focal":
+            mask = mask & agent.is_focal
+        if not bool(mask.any()):
+            return None
+        terms: dict[str, Tensor] = {}
+        for h in range(out.traj.shape[0]):
+            head_terms = self.loss(out.traj[h][mask], out.prob[h][mask], agent.y[mask], agent.y_valid[mask],
+                                   stage=self.stage)
+            for name, value in head_terms.items():
+                terms[name] = terms.get(name, 0.0) + value / out.traj.shape[0]
+        bsz = batch.num_graphs if hasattr(batch, "num_graphs") else 1
+        self.log_dict({f"train_{k}": v.detach() for k, v in terms.items()}, batch_size=bsz, prog_bar=False)
+        self.log("train_loss", terms["loss"].detach(), batch_size=bsz, prog_bar=True)
+        self.log("stage", float(self.stage), batch_size=bsz)
+        return terms["loss"]
+
+    def configure_optimizers(self) -> Any:
+        optimizer = torch.optim.Adam(self.parameters(), lr=1.0, weight_decay=self.weight_decay)
+        schedule = self.lr_schedule
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda epoch: lr_at(epoch, schedule))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+
+    # ------------------------------------------------------------------ evaluation
+    def _evaluate(self, batch: HeteroData, metrics: MetricCollection, where: str) -> None:
+        if self._bad_batch(batch, where):
+            return
+        traj, prob = self.predict_modes(batch)
+        traj, prob, y = focal_predictions(batch, traj, prob)
+        valid = batch["agent"].y_valid[batch["agent"].is_focal].all(dim=1)
+        if not bool(valid.any()):
+            return
+        metrics.update(traj[valid], prob[valid], y[valid])
+        if where == "test":
+            self.test_branches.update(traj[valid], prob[valid], y[valid])
+
+    def validation_step(self, batch: HeteroData, batch_idx: int) -> None:
+        self._evaluate(batch, self.val_metrics, "val")
+
+    def on_validation_epoch_end(self) -> None:
+        self.log_dict(self.val_metrics.compute(), prog_bar=True)
+        self.val_metrics.reset()
+
+    def test_step(self, batch: HeteroData, batch_idx: int) -> None:
+        self._evaluate(batch, self.test_metrics, "test")
+
+    def on_test_epoch_end(self) -> None:
+        values = self.test_metrics.compute()
+        self.log_dict(values)
+        fde, hit = self.test_branches.compute()
+        self.test_metrics.reset()
+        self.test_branches.reset()
+        if self.trainer.is_global_zero:
+            table = format_branch_table(fde, hit)
+            print("\nPer-branch FDE / Hit Rate (Table III):\n" + table)
+            self._write_metrics({k: float(v) for k, v in values.items()}, fde, hit)
+
+    def _write_metrics(self, values: dict[str, float], fde: Tensor, hit: Tensor) -> None:
+        folder = self.metrics_dir or (self.logger.log_dir if self.logger and self.logger.log_dir else ".")
+        path = Path(folder) / "test_metrics.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {**values, "branch_fde": fde.tolist(), "branch_hit_rate": hit.tolist()}
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(payload, indent=2))
+        tmp.replace(path)
+        print(f"test metrics written to {path}")
+
+    def predict_step(self, batch: HeteroData, batch_idx: int) -> dict[str, Any]:
+        """Focal-agent forecasts in the city frame: one entry per scene of the batch."""
+        traj, prob = self.predict_modes(batch)
+        traj, prob, _ = focal_predictions(batch, traj, prob)
+        world = to_world(traj, batch.origin.to(traj), batch.rotation.to(traj))
+        focal = batch["agent"].is_focal.nonzero().flatten().tolist()
+        track_ids = [tid for ids in _as_lists(batch["agent"].track_id) for tid in ids]
+        return {
+            "scenario_id": scenario_names(batch),
+            "city": _as_list(batch.city),
+            "track_id": [track_ids[i] for i in focal],
+            "traj": world.detach().cpu(),
+            "prob": prob.detach().cpu(),
+        }
+
+
+def _as_list(value: Any) -> list[Any]:
+    return [value] if isinstance(value, str) else list(value)
+
+
+def _as_lists(value: Any) -> list[list[str]]:
+    """``track_id`` is a list of str for one scene and a list of lists after batching."""
+    if value and isinstance(value[0], str):
+        return [list(value)]
+    return [list(v) for v in value]

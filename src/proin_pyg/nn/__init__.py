@@ -1,0 +1,10 @@
+"""The ProIn network (PyTorch Geometric modules)."""
+from .encoders import AgentEncoder, MapEncoder
+from .heads import Decoder, ModeBranches, ScoreHead, TrajectoryHead
+from .interaction import InteractionBlock, InteractionConv
+from .laneconv import LaneConv, lane_relations, stack_relations
+from .proin import ProIn, ProInOutput
+
+__all__ = ["ProIn", "ProInOutput", "InteractionConv", "InteractionBlock", "LaneConv", "AgentEncoder",
+           "MapEncoder", "Decoder", "ModeBranches", "TrajectoryHead", "ScoreHead", "lane_relations",
+           "stack_relations"]

@@ -1,0 +1,104 @@
+"""Multi-modal decoder: K residual branches, M2A_m, K trajectory MLPs and the score head."""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .interaction import InteractionBlock
+from .mlp import MLP, GroupedMLP
+from .sparse import EdgeSet
+
+
+class ModeBranches(nn.Module):
+    """K residual MLP branches: mode feature ``i*K + k`` = a_i + MLP_k(a_i).
+
+    Shapes: [N, H] -> [N*K, H] (agent-major).
+    """
+
+    def __init__(self, hidden: int, num_modes: int) -> None:
+        super().__init__()
+        self.mlps = GroupedMLP(num_modes, hidden, hidden, hidden)
+
+    def forward(self, a: Tensor) -> Tensor:
+        return (a[:, None] + self.mlps(a[:, None])).reshape(-1, a.size(1))
+
+
+class TrajectoryHead(nn.Module):
+    """K trajectory MLPs (mode k uses MLP_k) predicting F offsets added to the position at T.
+
+    Shapes: modes [N*K, H], pos [N, 2] -> traj [N, K, F, 2] (scene frame, absolute).
+    """
+
+    def __init__(self, hidden: int, num_modes: int, future_steps: int) -> None:
+        super().__init__()
+        self.num_modes, self.future_steps = num_modes, future_steps
+        self.mlps = GroupedMLP(num_modes, hidden, hidden, future_steps * 2)
+
+    def forward(self, modes: Tensor, pos: Tensor) -> Tensor:
+        n = pos.size(0)
+        off = self.mlps(modes.view(n, self.num_modes, -1))
+        return off.view(n, self.num_modes, self.future_steps, 2) + pos[:, None, None]
+
+
+class ScoreHead(nn.Module):
+    """One logit per mode from concat(trajectory offsets flattened, mode feature); shared MLP.
+
+    Shapes: offsets [N, K, F, 2], modes [N*K, H] -> logits [N, K].
+    """
+
+    def __init__(self, hidden: int, future_steps: int) -> None:
+        super().__init__()
+        self.mlp = MLP(future_steps * 2 + hidden, hidden, 1)
+
+    def forward(self, offsets: Tensor, modes: Tensor) -> Tensor:
+        n, k = offsets.shape[:2]
+        z = torch.cat([offsets.reshape(n * k, -1), modes], 1)
+        return self.mlp(z).view(n, k)
+
+
+class Decoder(nn.Module):
+    """One decoder of the self-ensemble: branches, M2A_m (optional), trajectories, scores.
+
+    Args:
+        hidden: feature size H.
+        num_modes: K.
+        future_steps: F.
+        m2a_layers: interaction layers of M2A_m; 0 disables it.
+    """
+
+    def __init__(self, hidden: int, num_modes: int, future_steps: int, m2a_layers: int) -> None:
+        super().__init__()
+        self.branches = ModeBranches(hidden, num_modes)
+        self.m2a_m = (InteractionBlock(m2a_layers, hidden, hidden, hidden) if m2a_layers > 0
+                      else None)
+        self.traj = TrajectoryHead(hidden, num_modes, future_steps)
+        self.score = ScoreHead(hidden, future_steps)
+
+    def forward(self, a: Tensor, pos: Tensor, lane: Tensor, l2m_index: Tensor,
+                l2m_attr: Tensor, return_attention: bool = False,
+                l2m_edges: Optional[EdgeSet] = None) -> tuple[Tensor, Tensor, Optional[list[Tensor]]]:
+        """
+        Args:
+            a: [N, H] agent features; pos: [N, 2] positions at T.
+            lane: [L, H] lane features; l2m_index: long [2, E] lane -> mode; l2m_attr: [E, 2].
+            l2m_edges: prebuilt :class:`~proin_pyg.nn.sparse.EdgeSet` of ``l2m_index``.
+
+        Returns:
+            traj [N, K, F, 2], logits [N, K], M2A_m weights (list of [E, H]) or None if disabled.
+        """
+        modes = self.branches(a)
+        weights = None
+        if self.m2a_m is not None:
+            modes, weights = self.m2a_m(lane, modes, l2m_index, l2m_attr, return_attention,
+                                        l2m_edges)
+        traj = self.traj(modes, pos)
+        logits = self.score(traj - pos[:, None, None], modes)
+        return traj, logits, weights
+
+
+def mode_softmax(logits: Tensor) -> Tensor:
+    """Softmax over the K modes (last dim)."""
+    return F.softmax(logits, -1)

@@ -1,0 +1,162 @@
+"""The ProIn network: encoders, progressive interaction (M2A_e, A2A, M2A_s, M2A_m), decoders."""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+from torch_geometric.data import HeteroData
+
+from .encoders import AgentEncoder, MapEncoder
+from .heads import Decoder, mode_softmax
+from .interaction import InteractionBlock
+from .laneconv import lane_relations, stack_relations
+from .sparse import EdgeSet
+
+AttentionDict = dict[str, list[tuple[Tensor, Tensor]]]
+
+
+class ProInOutput(NamedTuple):
+    """Network output (H = num_heads, N agents in the batch, K modes, F future steps).
+
+    Attributes:
+        traj: [H, N, K, F, 2] absolute positions in the scene frame.
+        logits: [H, N, K] mode scores before the softmax.
+        prob: [H, N, K] softmax over K.
+        attention: with ``return_attention``: stage name -> per layer (edge_index [2, E], weights
+            [E, hidden]). Stages: ``a2l`` (map-encoder fusion), ``m2a_e``, ``a2a``, ``m2a_s``,
+            ``m2a_m`` (decoder 0; ``m2a_m.h`` for decoder h > 0). Disabled stages are absent.
+    """
+
+    traj: Tensor
+    logits: Tensor
+    prob: Tensor
+    attention: Optional[AttentionDict] = None
+
+
+def _edges(data: HeteroData, key: tuple[str, str, str], src_pos: Tensor, dst_pos: Tensor
+           ) -> tuple[Tensor, Tensor]:
+    """(edge_index [2, E], edge_attr [E, 2]) of an edge type; empty when the type is missing.
+
+    A missing ``edge_attr`` is computed as source position - target position.
+    """
+    if key not in data.edge_types:
+        return (torch.empty(2, 0, dtype=torch.long, device=src_pos.device),
+                src_pos.new_empty(0, 2))
+    store = data[key]
+    ei = store.edge_index
+    attr = store.get("edge_attr")
+    if attr is None:
+        attr = src_pos[ei[0]] - dst_pos[ei[1]]
+    return ei, attr
+
+
+class ProIn(nn.Module):
+    """ProIn: progressive map-agent interaction for motion forecasting.
+
+    Pipeline: AgentEncoder; MapEncoder (input MLPs, agent->lane fusion, LaneConv); M2A_e
+    (lane->agent) -> A2A (agent->agent) -> M2A_s (lane->agent) -> K residual branches -> M2A_m
+    (lane->mode) -> K trajectory MLPs -> score head. With ``num_heads > 1`` the decoder (branches,
+    M2A_m, trajectories, scores) is replicated on the shared trunk (self-ensemble).
+
+    Args:
+        hist_steps: T (AV1 20, AV2 50).
+        future_steps: F (AV1 30, AV2 60).
+        num_modes: K.
+        hidden: feature size of every module (128).
+        lane_attr_dim: number of lane attribute columns A (AV1 4, AV2 34).
+        num_agent_types: agent type vocabulary size for the type embedding; 0 disables it (AV1).
+        dilations: pre/suc dilations of LaneConv ((1, 2, 4); AV2 (1, 2, 4, 8)).
+        m2a_layers: InteractionConv layers in each map-agent stage (M2A_e, M2A_s, M2A_m).
+        a2a_layers: layers of A2A.
+        a2m_layers: layers of the agent->lane fusion in the map encoder (0 disables it).
+        laneconv_layers: LaneConv layers (3).
+        use_m2a_e, use_a2a, use_m2a_s, use_m2a_m: Table I ablation switches; a disabled stage has
+            no parameters and is skipped (one-stage: ``use_m2a_s=use_m2a_m=False``).
+        num_heads: decoders in the self-ensemble (H).
+        return_attention: put the attention weights into the output by default.
+        type_dim: size of the agent type embedding.
+    """
+
+    def __init__(self, hist_steps: int = 20, future_steps: int = 30, num_modes: int = 6,
+                 hidden: int = 128, lane_attr_dim: int = 4, num_agent_types: int = 0,
+                 dilations: Sequence[int] = (1, 2, 4), m2a_layers: int = 1, a2a_layers: int = 1,
+                 a2m_layers: int = 1, laneconv_layers: int = 3, use_m2a_e: bool = True,
+                 use_a2a: bool = True, use_m2a_s: bool = True, use_m2a_m: bool = True,
+                 num_heads: int = 1, return_attention: bool = False, type_dim: int = 16) -> None:
+        super().__init__()
+        self.num_modes, self.future_steps, self.num_heads = num_modes, future_steps, num_heads
+        self.num_agent_types = num_agent_types
+        self.return_attention = return_attention
+        self.relations = lane_relations(list(dilations))
+        self.agent_encoder = AgentEncoder(hist_steps, hidden, num_agent_types, type_dim)
+        self.map_encoder = MapEncoder(hidden, lane_attr_dim, len(self.relations), hidden,
+                                      laneconv_layers, a2m_layers)
+        self.m2a_e = InteractionBlock(m2a_layers, hidden, hidden, hidden) if use_m2a_e else None
+        self.a2a = InteractionBlock(a2a_layers, hidden, hidden, hidden) if use_a2a else None
+        self.m2a_s = InteractionBlock(m2a_layers, hidden, hidden, hidden) if use_m2a_s else None
+        self.decoders = nn.ModuleList(
+            Decoder(hidden, num_modes, future_steps, m2a_layers if use_m2a_m else 0)
+            for _ in range(num_heads))
+
+    def forward(self, data: HeteroData, return_attention: Optional[bool] = None) -> ProInOutput:
+        """
+        Args:
+            data: a scenario graph or a batch of them (docs/schema.md); not modified.
+            return_attention: override the constructor's flag.
+
+        Returns:
+            :class:`ProInOutput` with traj [H, N, K, F, 2], logits/prob [H, N, K].
+        """
+        want_att = self.return_attention if return_attention is None else return_attention
+        agent, lane = data["agent"], data["lane"]
+        num_agents, k = agent.num_nodes, self.num_modes
+        apos, lpos = agent.pos, lane.pos
+        # mode i*K + k belongs to agent i (agent-major); do not trust batched mode.agent_index
+        mode_pos = apos.repeat_interleave(k, 0)
+        if "mode" in data.node_types and data["mode"].num_nodes not in (None, num_agents * k):
+            raise ValueError(f"{data['mode'].num_nodes} mode nodes, expected {num_agents} x {k}")
+
+        att: AttentionDict = {}
+
+        def record(name: str, ei: Tensor, weights: Optional[list[Tensor]]) -> None:
+            if want_att and weights:
+                att[name] = [(ei, w) for w in weights]
+
+        a = self.agent_encoder(agent.x, agent.type if self.num_agent_types > 0 else None)
+
+        lane_ei = {rel: data["lane", rel, "lane"].edge_index for rel in self.relations
+                   if ("lane", rel, "lane") in data.edge_types}
+        stacked = stack_relations(lane_ei, self.relations, lane.num_nodes).to(apos.device)
+        a2l = _edges(data, ("agent", "to", "lane"), apos, lpos)
+        num_lanes = lane.num_nodes
+        m, w = self.map_encoder(lane.x, a, a2l[0], a2l[1], stacked, want_att,
+                                EdgeSet(a2l[0], num_agents, num_lanes))
+        record("a2l", a2l[0], w)
+
+        l2a = _edges(data, ("lane", "to", "agent"), lpos, apos)
+        l2a_edges = EdgeSet(l2a[0], num_lanes, num_agents)  # shared by M2A_e and M2A_s
+        if self.m2a_e is not None:
+            a, w = self.m2a_e(m, a, *l2a, want_att, l2a_edges)
+            record("m2a_e", l2a[0], w)
+        if self.a2a is not None:
+            a2a = _edges(data, ("agent", "to", "agent"), apos, apos)
+            a, w = self.a2a(a, a, *a2a, want_att, EdgeSet(a2a[0], num_agents, num_agents))
+            record("a2a", a2a[0], w)
+        if self.m2a_s is not None:
+            a, w = self.m2a_s(m, a, *l2a, want_att, l2a_edges)
+            record("m2a_s", l2a[0], w)
+
+        l2m = _edges(data, ("lane", "to", "mode"), lpos, mode_pos)
+        l2m_edges = EdgeSet(l2m[0], num_lanes, num_agents * k)  # shared by all decoders
+        if self.decoders[0].m2a_m is not None:
+            # lane->mode edges repeat lane->agent edges (same Δd): phi1 once per (lane, agent)
+            l2m_edges.share_edge_features(l2m_edges.src * num_agents + l2m_edges.dst // k)
+        trajs, logits = [], []
+        for h, dec in enumerate(self.decoders):
+            traj, logit, w = dec(a, apos, m, *l2m, want_att, l2m_edges)
+            record("m2a_m" if h == 0 else f"m2a_m.{h}", l2m[0], w)
+            trajs.append(traj)
+            logits.append(logit)
+        traj_t, logit_t = torch.stack(trajs), torch.stack(logits)
+        return ProInOutput(traj_t, logit_t, mode_softmax(logit_t), att if want_att else None)

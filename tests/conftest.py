@@ -1,0 +1,38 @@
+"""Shared fixtures: the real Argoverse samples in ../shared/data.
+
+``PROIN_SHARED_DATA`` overrides the location. When ``PROIN_REQUIRE_DATA=1`` (set by CI) a missing
+folder fails the tests that need it instead of skipping them.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_data_dir() -> Path:
+    return Path(os.environ.get("PROIN_SHARED_DATA", REPO.parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    path = shared_data_dir()
+    if not (path / "argoverse1").is_dir() or not (path / "argoverse2").is_dir():
+        msg = f"real Argoverse samples not found at {path} (set PROIN_SHARED_DATA)"
+        if os.environ.get("PROIN_REQUIRE_DATA") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return path
+
+
+@pytest.fixture(scope="session")
+def av1_root(shared_data: Path) -> Path:
+    return shared_data / "argoverse1"
+
+
+@pytest.fixture(scope="session")
+def av2_root(shared_data: Path) -> Path:
+    return shared_data / "argoverse2"

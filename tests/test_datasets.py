@@ -1,0 +1,289 @@
+"""Datasets, storage and data module on the real Argoverse samples (copied into tmp roots)."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from torch import Tensor
+from torch_geometric.loader import DataLoader
+
+import proin_pyg.data.datasets as datasets_mod
+import proin_pyg.data.storage as storage
+from proin_pyg.data import (AV1_LANE_FEATURES, Argoverse1Dataset, Argoverse2Dataset,
+                            InteractionGraph, ScenarioDataModule, ScenarioError, ScenarioGraph,
+                            build_av1_scene, decode_scene, encode_scene, load_scene, save_scene)
+
+AV1_SAMPLE = ["2645", "3700", "3828", "3861", "4791"]
+
+
+def assert_graph_equal(a, b) -> None:
+    """Same stores, attribute names (in order), dtypes and values."""
+    assert type(a) is type(b)
+    assert a.node_types == b.node_types and a.edge_types == b.edge_types
+    for sa, sb in zip(a.stores, b.stores):
+        assert list(sa.keys()) == list(sb.keys()), (sa._key, sa.keys(), sb.keys())
+        for key in sa.keys():
+            va, vb = sa[key], sb[key]
+            if isinstance(va, Tensor):
+                assert va.dtype == vb.dtype and va.shape == vb.shape, (sa._key, key)
+                assert torch.equal(va, vb), (sa._key, key)
+            else:
+                assert type(va) is type(vb) and va == vb, (sa._key, key)
+
+
+@pytest.fixture()
+def av1_tmp(tmp_path: Path, av1_root: Path) -> Path:
+    """A dataset root with the 5 official sample CSVs as split ``train`` (maps stay shared)."""
+    data = tmp_path / "av1" / "train" / "data"
+    data.mkdir(parents=True)
+    for name in AV1_SAMPLE:
+        shutil.copy(av1_root / "forecasting_sample" / "data" / f"{name}.csv", data)
+    return tmp_path / "av1"
+
+
+@pytest.fixture()
+def av2_tmp(tmp_path: Path, av2_root: Path) -> Path:
+    """A dataset root with 4 train, 2 val scenarios and the test scenario."""
+    root = tmp_path / "av2"
+    for split, count in (("train", 4), ("val", 2), ("test", 1)):
+        for folder in sorted((av2_root / split).iterdir())[:count]:
+            shutil.copytree(folder, root / split / folder.name)
+    return root
+
+
+def av1(root: Path, av1_root: Path, **kwargs) -> Argoverse1Dataset:
+    kwargs.setdefault("log", False)
+    return Argoverse1Dataset(root, "train", map_dir=av1_root / "map_files", **kwargs)
+
+
+def count_calls(monkeypatch) -> list[str]:
+    """Record the raw paths processed (serial processing calls the module-level function)."""
+    calls: list[str] = []
+    original = datasets_mod._process_one
+
+    def spy(task):
+        calls.append(Path(task[1]).stem)
+        return original(task)
+
+    monkeypatch.setattr(datasets_mod, "_process_one", spy)
+    return calls
+
+
+def corrupt(root: Path, name: str = "9999") -> None:
+    (root / "train" / "data" / f"{name}.csv").write_text("TIMESTAMP,TRACK_ID\n1,x\n")
+
+
+# ---- processing -------------------------------------------------------------------------------
+
+
+def test_av1_processing_order_and_attributes(av1_tmp: Path, av1_root: Path) -> None:
+    ds = av1(av1_tmp, av1_root)
+    assert len(ds) == 5 and ds.scenario_ids == AV1_SAMPLE
+    assert [ds[i].scenario_id for i in range(5)] == AV1_SAMPLE
+    assert Path(ds.processed_dir).parent == av1_tmp / "processed"
+    assert Path(ds.processed_dir).name.startswith("train-")
+    assert sorted(p.name for p in Path(ds.processed_dir).glob("*.scene")) == \
+        sorted(f"{n}.scene" for n in AV1_SAMPLE)
+    assert ds.lane_feature_names == AV1_LANE_FEATURES and ds.num_hist == 20 and ds.num_future == 30
+    assert ds.agent_types == ["AV", "AGENT", "OTHERS"]
+    scene = ds[0]
+    assert isinstance(scene, ScenarioGraph) and scene["agent"].x.shape[1:] == (20, 3)
+    assert ("lane", "pre_4", "lane") in scene.edge_types
+    other = av1(av1_tmp, av1_root, dilations=(1, 2))
+    assert other.processed_dir != ds.processed_dir  # preprocessing args hashed into the folder
+    assert ("lane", "pre_4", "lane") not in other[0].edge_types
+
+
+def test_resumable(av1_tmp: Path, av1_root: Path, monkeypatch) -> None:
+    av1(av1_tmp, av1_root)
+    calls = count_calls(monkeypatch)
+    ds = av1(av1_tmp, av1_root)
+    assert calls == [] and len(ds) == 5
+    (Path(ds.processed_dir) / "3828.scene").unlink()
+    ds = av1(av1_tmp, av1_root)
+    assert calls == ["3828"] and len(ds) == 5
+
+
+def test_subset(av1_tmp: Path, av1_root: Path) -> None:
+    ds = av1(av1_tmp, av1_root, subset=2)
+    assert ds.scenario_ids == AV1_SAMPLE[:2]
+    assert len(list(Path(ds.processed_dir).glob("*.scene"))) == 2
+
+
+def test_parallel_equals_serial(av2_tmp: Path) -> None:
+    serial = Argoverse2Dataset(av2_tmp, "train", log=False)
+    files = {p.name: p.read_bytes() for p in Path(serial.processed_dir).glob("*.scene")}
+    parallel = Argoverse2Dataset(av2_tmp, "train", num_workers=2, force_reload=True, log=False)
+    assert {p.name: p.read_bytes() for p in Path(parallel.processed_dir).glob("*.scene")} == files
+    assert len(parallel) == 4 and parallel.scenario_ids == sorted(parallel.scenario_ids)
+
+
+def test_av2_splits(av2_tmp: Path) -> None:
+    test = Argoverse2Dataset(av2_tmp, "test", log=False)
+    scene = test[0]
+    assert scene["agent"].x.shape[1:] == (50, 3) and scene["agent"].y.shape[1:] == (60, 2)
+    assert not scene["agent"].y_valid.any()
+    val = Argoverse2Dataset(av2_tmp, "val", log=False)
+    assert len(val) == 2 and ("lane", "suc_8", "lane") in val[0].edge_types
+
+
+# ---- atomicity -------------------------------------------------------------------------------
+
+
+def test_atomic_write_failure_leaves_nothing(tmp_path: Path, monkeypatch) -> None:
+    def boom(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(storage.os, "replace", boom)
+    with pytest.raises(OSError):
+        storage.atomic_write_bytes(tmp_path / "a.scene", b"x" * 1000)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_crash_mid_processing_then_resume(av1_tmp: Path, av1_root: Path, monkeypatch) -> None:
+    written: list[str] = []
+    original = storage.atomic_write_bytes
+
+    def crash_on_third(path, payload):
+        if len(written) == 2:  # write half a file, then die as a killed process would
+            with open(Path(path).parent / (storage.TEMP_PREFIX + Path(path).name + ".x"), "wb") as f:
+                f.write(payload[: len(payload) // 2])
+            raise KeyboardInterrupt
+        written.append(Path(path).name)
+        original(path, payload)
+
+    monkeypatch.setattr(storage, "atomic_write_bytes", crash_on_third)
+    with pytest.raises(KeyboardInterrupt):
+        av1(av1_tmp, av1_root)
+    out = next((av1_tmp / "processed").iterdir())
+    assert sorted(p.name for p in out.glob("*.scene")) == sorted(written)
+    assert any(p.name.startswith(storage.TEMP_PREFIX) for p in out.iterdir())
+    monkeypatch.setattr(storage, "atomic_write_bytes", original)
+    calls = count_calls(monkeypatch)
+    ds = av1(av1_tmp, av1_root)
+    assert sorted(calls) == sorted(set(AV1_SAMPLE) - {Path(n).stem for n in written})
+    assert not any(p.name.startswith(storage.TEMP_PREFIX) for p in out.iterdir())
+    assert [ds[i].scenario_id for i in range(len(ds))] == AV1_SAMPLE
+
+
+# ---- bad inputs --------------------------------------------------------------------------------
+
+
+def test_skipped_non_strict(av1_tmp: Path, av1_root: Path, capsys) -> None:
+    corrupt(av1_tmp)
+    ds = av1(av1_tmp, av1_root, log=True)
+    assert ds.scenario_ids == AV1_SAMPLE and list(ds.skipped) == ["9999"]
+    report = json.loads((Path(ds.processed_dir) / "skipped.json").read_text())
+    assert report["count"] == 1 and list(report["files"]) == ["9999"]
+    assert sum(report["by_reason"].values()) == 1
+    assert "skipped 1 of 6" in capsys.readouterr().err
+    again = av1(av1_tmp, av1_root)  # recorded: not retried, still excluded
+    assert again.scenario_ids == AV1_SAMPLE
+
+
+def test_skipped_strict(av1_tmp: Path, av1_root: Path) -> None:
+    corrupt(av1_tmp)
+    with pytest.raises(ScenarioError, match="9999.csv"):
+        av1(av1_tmp, av1_root, strict=True)
+    av1(av1_tmp, av1_root)  # non-strict run records it ...
+    with pytest.raises(ScenarioError, match="9999.csv"):
+        av1(av1_tmp, av1_root, strict=True)  # ... and strict retries it
+
+
+def test_missing_root_explains_download(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="forecasting_train_v1.1.tar.gz") as info:
+        Argoverse1Dataset(tmp_path / "nothing", "train")
+    assert "hd_maps.tar.gz" in str(info.value) and "train/data/*.csv" in str(info.value)
+    (tmp_path / "av1" / "train").mkdir(parents=True)  # wrong layout: no data/ folder
+    with pytest.raises(FileNotFoundError, match="data"):
+        Argoverse1Dataset(tmp_path / "av1", "train")
+    with pytest.raises(FileNotFoundError, match="Argoverse 2") as info:
+        Argoverse2Dataset(tmp_path / "nothing", "train")
+    assert "scenario_<scenario_id>.parquet" in str(info.value)
+
+
+# ---- storage ----------------------------------------------------------------------------------
+
+
+def test_storage_round_trip_real(av1_root: Path, av2_tmp: Path, tmp_path: Path) -> None:
+    scenes = [build_av1_scene(av1_root / "forecasting_sample" / "data" / f"{n}.csv",
+                              av1_root / "map_files") for n in AV1_SAMPLE[:3]]
+    from proin_pyg.data import build_av2_scene
+
+    scenes += [build_av2_scene(p) for p in sorted((av2_tmp / "train").iterdir())[:2]]
+    scenes += [build_av2_scene(next((av2_tmp / "test").iterdir()))]
+    for scene in scenes:
+        for variant in (scene, InteractionGraph()(scene)):
+            assert_graph_equal(decode_scene(encode_scene(variant)), variant)
+        nbytes = save_scene(scene, tmp_path / "s.scene")
+        assert nbytes == os.path.getsize(tmp_path / "s.scene")
+        assert_graph_equal(load_scene(tmp_path / "s.scene"), scene)
+    av1_sizes = [len(encode_scene(s)) for s in scenes[:3]]
+    assert max(av1_sizes) < 50_000, av1_sizes
+
+
+def test_storage_fallbacks_exact(av1_root: Path) -> None:
+    """Values that break the compact codecs' assumptions still round-trip exactly."""
+    scene = build_av1_scene(av1_root / "forecasting_sample" / "data" / "2645.csv", av1_root / "map_files")
+    odd = scene.clone()
+    odd["lane"].x[3, 5] = 0.5  # non-binary attribute
+    odd["lane"].pos = odd["lane"].pos + 1  # pos != (Cx, Cy)
+    odd["lane"].lane_id[4] = -7  # ids not constant along a lane
+    index = odd["lane", "suc_1", "lane"].edge_index
+    odd["lane", "suc_1", "lane"].edge_index = index[:, torch.randperm(index.size(1))]
+    odd["agent"].x[0, 0, 2] = 0.25  # non-binary valid flag
+    odd["agent"].y = torch.zeros_like(odd["agent"].y)
+    odd["agent"].extra = torch.tensor([70000, -3], dtype=torch.int32)
+    odd.note = ("a", 1)
+    assert_graph_equal(decode_scene(encode_scene(odd)), odd)
+    with pytest.raises(TypeError):
+        bad = scene.clone()
+        bad.obj = object()
+        encode_scene(bad)
+
+
+# ---- batching / data module -------------------------------------------------------------------
+
+
+def test_batching_invariance(av1_tmp: Path, av1_root: Path) -> None:
+    ds = av1(av1_tmp, av1_root, transform=InteractionGraph())
+    loader = DataLoader(ds, batch_size=3, shuffle=False)
+    seen = 0
+    for batch in loader:
+        for i in range(batch.num_graphs):
+            alone = ds[seen]
+            part = batch.get_example(i)
+            assert part.scenario_id == alone.scenario_id
+            for store in alone.stores:
+                key = store._key
+                other = part[key] if key is not None else part
+                for name, value in store.items():
+                    if isinstance(value, Tensor):
+                        assert torch.equal(other[name], value), (key, name)
+            seen += 1
+    assert seen == len(ds)
+    batch = next(iter(loader))
+    offsets = batch["agent"].ptr[:-1].repeat_interleave(torch.tensor(
+        [ds[i]["mode"].num_nodes for i in range(3)]))
+    expected = torch.cat([ds[i]["mode"].agent_index for i in range(3)]) + offsets
+    assert torch.equal(batch["mode"].agent_index, expected)
+
+
+def test_datamodule(av2_tmp: Path) -> None:
+    dm = ScenarioDataModule(dataset_class="Argoverse2Dataset", root=str(av2_tmp), batch_size=2,
+                            train_subset=3, num_modes=6, flip_p=1.0, mask_p=1.0)
+    dm.prepare_data()
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert batch.num_graphs == 2
+    assert batch["mode"].num_nodes == 6 * batch["agent"].num_nodes
+    assert len(dm.dataset("train")) == 3 and len(dm.dataset("val")) == 2
+    val = next(iter(dm.val_dataloader()))
+    # augmentation is train-only: a val scene equals its un-augmented processed scene
+    plain = Argoverse2Dataset(av2_tmp, "val", log=False)[0]  # (keep the graph: stores hold weakrefs)
+    assert torch.equal(val["agent"].pos[: plain["agent"].num_nodes], plain["agent"].pos)
+    assert next(iter(dm.predict_dataloader()))["agent"].y_valid.any().item() is False

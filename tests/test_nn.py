@@ -1,0 +1,261 @@
+"""Tests of the ProIn network (src/proin_pyg/nn) on random scenario graphs."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch_geometric.data import HeteroData
+from torch_geometric.loader import DataLoader
+from torch_geometric.utils import scatter, softmax
+
+from graphs import random_scene
+from proin_pyg.nn import InteractionConv, LaneConv, ProIn, ProInOutput
+from proin_pyg.nn.laneconv import lane_relations, stack_relations
+
+HID = 32
+
+
+def small_model(**kw) -> ProIn:
+    torch.manual_seed(0)
+    args = dict(hist_steps=20, future_steps=30, num_modes=6, hidden=HID, lane_attr_dim=4)
+    args.update(kw)
+    return ProIn(**args).eval()
+
+
+def scene(seed: int = 0, n: int = 6, lanes: int = 60, **kw) -> HeteroData:
+    return random_scene(n, lanes, seed=seed, **kw)
+
+
+def permute_scene(data: HeteroData, agent_perm: torch.Tensor, lane_perm: torch.Tensor,
+                  k: int) -> HeteroData:
+    """Reorder agents and lanes: new node n is old node perm[n]; edges remapped and shuffled."""
+    out = HeteroData()
+    n, num_lanes = agent_perm.numel(), lane_perm.numel()
+    mode_perm = (agent_perm[:, None] * k + torch.arange(k)).reshape(-1)
+    perms = {"agent": agent_perm, "lane": lane_perm, "mode": mode_perm}
+    inv = {t: torch.argsort(p) for t, p in perms.items()}
+    for t in ("agent", "lane"):
+        for key, val in data[t].items():
+            out[t][key] = val[perms[t]] if isinstance(val, torch.Tensor) else val
+    out["mode"].num_nodes = n * k
+    out["mode"].agent_index = torch.arange(n).repeat_interleave(k)
+    out["mode"].mode_index = torch.arange(k).repeat(n)
+    g = torch.Generator().manual_seed(1)
+    for (s, r, d), store in data.edge_items():
+        ei = store.edge_index
+        order = torch.randperm(ei.size(1), generator=g)
+        out[s, r, d].edge_index = torch.stack([inv[s][ei[0]], inv[d][ei[1]]])[:, order]
+        if "edge_attr" in store:
+            out[s, r, d].edge_attr = store.edge_attr[order]
+    assert num_lanes == data["lane"].num_nodes
+    return out
+
+
+def test_output_shapes_and_attention_dict():
+    model = small_model(num_heads=2)
+    data = scene()
+    out = model(data, return_attention=True)
+    assert isinstance(out, ProInOutput)
+    n = data["agent"].num_nodes
+    assert out.traj.shape == (2, n, 6, 30, 2)
+    assert out.logits.shape == out.prob.shape == (2, n, 6)
+    torch.testing.assert_close(out.prob.sum(-1), torch.ones(2, n))
+    assert set(out.attention) == {"a2l", "m2a_e", "a2a", "m2a_s", "m2a_m", "m2a_m.1"}
+    assert model(data).attention is None
+
+
+def test_forward_does_not_mutate_input():
+    data = scene()
+    before = {k: v.clone() for k, v in data["agent"].items() if isinstance(v, torch.Tensor)}
+    keys = set(data.edge_types)
+    small_model()(data)
+    assert set(data.edge_types) == keys
+    for k, v in before.items():
+        assert torch.equal(data["agent"][k], v)
+
+
+def test_permutation_equivariance():
+    model = small_model()
+    data = scene(n=7, lanes=80)
+    g = torch.Generator().manual_seed(0)
+    ap = torch.randperm(7, generator=g)
+    lp = torch.randperm(80, generator=g)
+    with torch.no_grad():
+        ref = model(data)
+        out = model(permute_scene(data, ap, lp, 6))
+    torch.testing.assert_close(out.traj, ref.traj[:, ap], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out.logits, ref.logits[:, ap], atol=1e-5, rtol=1e-5)
+
+
+def test_batching_does_not_change_a_scene():
+    model = small_model()
+    scenes = [scene(seed=s, n=3 + s, lanes=40 + 10 * s) for s in range(3)]
+    batch = next(iter(DataLoader(scenes, batch_size=3)))
+    with torch.no_grad():
+        out = model(batch)
+        ptr = batch["agent"].ptr
+        for i, s in enumerate(scenes):
+            single = model(s)
+            torch.testing.assert_close(out.traj[:, ptr[i]:ptr[i + 1]], single.traj, atol=1e-5, rtol=0)
+            torch.testing.assert_close(out.prob[:, ptr[i]:ptr[i + 1]], single.prob, atol=1e-5, rtol=0)
+
+
+def test_attention_sums_to_one_per_target_and_channel():
+    model = small_model()
+    data = scene()
+    with torch.no_grad():
+        att = model(data, return_attention=True).attention
+    assert att
+    for name, layers in att.items():
+        for ei, w in layers:
+            assert w.shape == (ei.size(1), HID)
+            sums = scatter(w, ei[1], 0, reduce="sum")
+            has = torch.zeros(sums.size(0), dtype=torch.bool)
+            has[ei[1]] = True
+            torch.testing.assert_close(sums[has], torch.ones_like(sums[has]), msg=name)
+
+
+def test_every_parameter_gets_a_gradient():
+    model = small_model(num_agent_types=3, num_heads=2).train()
+    data = scene(num_agent_types=3)
+    out = model(data)
+    (out.traj.square().mean() + out.logits.square().mean()).backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert not missing
+
+
+def test_no_nan_without_lanes_in_range_or_single_agent():
+    model = small_model()
+    data = scene(n=4)
+    # agent 2 has no lanes in range: drop its lane->agent / lane->mode / agent->lane edges
+    for key, tgt in ((("lane", "to", "agent"), lambda d: d != 2),
+                     (("lane", "to", "mode"), lambda d: d // 6 != 2)):
+        store = data[key]
+        keep = tgt(store.edge_index[1])
+        store.edge_index, store.edge_attr = store.edge_index[:, keep], store.edge_attr[keep]
+    out = model(data)
+    assert torch.isfinite(out.traj).all() and torch.isfinite(out.prob).all()
+    one = scene(n=1)
+    assert one["agent", "to", "agent"].edge_index.size(1) == 0
+    out = model(one)
+    assert out.traj.shape == (1, 1, 6, 30, 2) and torch.isfinite(out.traj).all()
+    # missing edge types entirely
+    del one["lane", "to", "mode"], one["lane", "left", "lane"], one["agent", "to", "agent"]
+    assert torch.isfinite(model(one).traj).all()
+
+
+def _naive_interaction(conv: InteractionConv, x_src, x_dst, ei, ea):
+    """eq. 3/4 with the literal concatenation (no splitting or folding)."""
+    j, i = ei
+    g = conv.phi2(torch.cat([conv.w1(x_dst)[i], x_src[j], conv.phi1(ea)], 1))
+    alpha = softmax(conv.phi3(g), i, num_nodes=x_dst.size(0))
+    agg = scatter(alpha * conv.w3(g), i, 0, dim_size=x_dst.size(0), reduce="sum")
+    return conv.w2(x_dst) + agg, alpha
+
+
+@pytest.mark.parametrize("src_dim,dst_dim", [(128, 128), (24, 40)])
+def test_split_phi2_matches_naive(src_dim, dst_dim):
+    torch.manual_seed(0)
+    conv = InteractionConv(src_dim, dst_dim, hidden=128, post="none")
+    x_src, x_dst = torch.randn(30, src_dim), torch.randn(11, dst_dim)
+    ei = torch.stack([torch.randint(0, 30, (200,)), torch.randint(0, 10, (200,))])  # node 10: none
+    ea = torch.randn(200, 2) * 10
+    ref, ref_alpha = _naive_interaction(conv, x_src, x_dst, ei, ea)
+    for fast in (True, False):  # sorted-CSR path and the propagate + PyG softmax reference
+        out, alpha = conv(x_src, x_dst, ei, ea, return_attention=True, fast=fast)
+        torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(alpha, ref_alpha, atol=1e-6, rtol=1e-4)
+        torch.testing.assert_close(out[10], conv.w2(x_dst[10]))  # no neighbours: a_i W2
+
+
+def test_fast_paths_match_reference_gradients():
+    torch.manual_seed(0)
+    conv = InteractionConv(16, 24, hidden=32).double()
+    x_src = torch.randn(30, 16, dtype=torch.double, requires_grad=True)
+    x_dst = torch.randn(11, 24, dtype=torch.double, requires_grad=True)
+    ei = torch.stack([torch.randint(0, 30, (120,)), torch.randint(0, 10, (120,))])
+    ea = torch.randn(120, 2, dtype=torch.double) * 5
+    grads = []
+    for fast in (True, False):
+        out = conv(x_src, x_dst, ei, ea, fast=fast)
+        g = torch.autograd.grad(out.square().sum(), [x_src, x_dst, *conv.parameters()])
+        grads.append(g)
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b)
+    rels = lane_relations([1])
+    lane = LaneConv(8, len(rels)).double()
+    x = torch.randn(15, 8, dtype=torch.double, requires_grad=True)
+    idx = stack_relations({r: torch.randint(0, 15, (2, 20)) for r in rels}, rels, 15)
+    ga = torch.autograd.grad(lane(x, idx).square().sum(), x)[0]
+    gb = torch.autograd.grad(lane(x, idx, fast=False).square().sum(), x)[0]
+    torch.testing.assert_close(ga, gb)
+
+
+def test_interaction_post_block_residual():
+    torch.manual_seed(0)
+    conv = InteractionConv(8, 16, hidden=32)
+    x_dst = torch.randn(5, 16)
+    empty = torch.empty(2, 0, dtype=torch.long)
+    out = conv(torch.randn(3, 8), x_dst, empty, torch.empty(0, 2))
+    g = conv.w2(x_dst)
+    ref = F.relu(x_dst + conv.post_lin_norm(conv.post_lin(F.relu(conv.post_norm(g)))))
+    torch.testing.assert_close(out, ref)
+
+
+def test_laneconv_matches_per_relation_sum():
+    torch.manual_seed(0)
+    rels = lane_relations([1, 2])
+    conv = LaneConv(16, len(rels), norm="none")
+    x = torch.randn(20, 16)
+    eis = {r: torch.randint(0, 20, (2, 15)) for r in rels if r != "left"}  # 'left' missing
+    out = conv(x, stack_relations(eis, rels, 20))
+    c = 16
+    w = conv.lin.weight
+    y = x @ w[:, :c].T
+    for r, name in enumerate(rels):
+        if name in eis:
+            agg = scatter(x[eis[name][0]], eis[name][1], 0, dim_size=20, reduce="sum")
+            y = y + agg @ w[:, (r + 1) * c:(r + 2) * c].T
+    ref = F.relu(conv.lin2(F.relu(y)) + x)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+
+
+ABLATIONS = {
+    "one_stage": dict(use_m2a_s=False, use_m2a_m=False),
+    "no_m2a_m": dict(use_m2a_m=False),
+    "no_m2a_s": dict(use_m2a_s=False),
+    "no_a2a": dict(use_a2a=False),
+    "no_m2a_e": dict(use_m2a_e=False),
+}
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_ablation_switches(name):
+    flags = ABLATIONS[name]
+    full, abl = small_model(), small_model(**flags)
+    stages = {"use_m2a_e": "m2a_e", "use_a2a": "a2a", "use_m2a_s": "m2a_s"}
+    for flag, attr in stages.items():
+        assert (getattr(abl, attr) is None) == (flag in flags)
+    assert (abl.decoders[0].m2a_m is None) == ("use_m2a_m" in flags)
+    n_full = sum(p.numel() for p in full.parameters())
+    n_abl = sum(p.numel() for p in abl.parameters())
+    assert n_abl < n_full
+    # same weights for the shared modules: outputs still differ
+    abl.load_state_dict(full.state_dict(), strict=False)
+    data = scene()
+    with torch.no_grad():
+        a_out = abl(data, return_attention=True)
+        f_out = full(data)
+    assert not torch.allclose(a_out.traj, f_out.traj)
+    absent = {stages.get(f, "m2a_m") for f in flags}
+    assert not absent & set(a_out.attention)
+
+
+def test_av2_preset_runs():
+    model = small_model(hist_steps=50, future_steps=60, lane_attr_dim=34, num_agent_types=10,
+                        dilations=[1, 2, 4, 8], m2a_layers=2)
+    data = random_scene(5, 50, hist=50, fut=60, lane_attr_dim=34, dilations=(1, 2, 4, 8),
+                        num_agent_types=10)
+    out = model(data, return_attention=True)
+    assert out.traj.shape == (1, 5, 6, 60, 2)
+    assert len(out.attention["m2a_e"]) == 2

@@ -1,0 +1,339 @@
+"""Synthetic scenario generator: official layouts and schemas, plausible motion, determinism.
+
+Files are checked against FORMATS.md with plain pandas / pyarrow / xml.etree parsers here, and
+(further down) through the project readers, i.e. the same code path as real data.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+from scipy.spatial import cKDTree
+
+from proin_pyg.data.synthetic import generate, split_counts
+from proin_pyg.data.synthetic.cli import main_synth
+
+DT = 0.1
+UUID_TRACK = re.compile(r"^00000000-0000-0000-0000-\d{12}$")
+UUID = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-4[0-9a-f]{3}-[89ab][0-9a-f]{3}-[0-9a-f]{12}$")
+MARKS = {"DASH_SOLID_YELLOW", "DASH_SOLID_WHITE", "DASHED_WHITE", "DASHED_YELLOW", "DOUBLE_SOLID_YELLOW",
+         "DOUBLE_SOLID_WHITE", "DOUBLE_DASH_YELLOW", "DOUBLE_DASH_WHITE", "SOLID_YELLOW", "SOLID_WHITE",
+         "SOLID_DASH_WHITE", "SOLID_DASH_YELLOW", "SOLID_BLUE", "NONE", "UNKNOWN"}
+AV2_COLUMNS = [
+    ("observed", "bool"), ("track_id", "string"), ("object_type", "string"), ("object_category", "int64"),
+    ("timestep", "int64"), ("position_x", "double"), ("position_y", "double"), ("heading", "double"),
+    ("velocity_x", "double"), ("velocity_y", "double"), ("scenario_id", "string"),
+    ("start_timestamp", "double"), ("end_timestamp", "double"), ("num_timestamps", "int64"),
+    ("focal_track_id", "string"), ("city", "string"),
+]
+SPLITS = {"train": 0.5, "val": 0.25, "test": 0.25}
+
+
+@pytest.fixture(scope="module")
+def av1_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("av1")
+    generate("av1", out, 12, seed=3, splits=SPLITS, city_grid=8)
+    return out
+
+
+@pytest.fixture(scope="module")
+def av2_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("av2")
+    generate("av2", out, 12, seed=3, splits=SPLITS, city_grid=8)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# plain parsers (FORMATS.md), independent of the project readers
+# ------------------------------------------------------------------------------------------------
+def parse_av1_xml(path: Path) -> dict[int, dict]:
+    """Lanes of an AV1 vector map, parsed by the loader's rules (§A2.2); asserts the schema."""
+    root = ET.parse(path).getroot()
+    nodes: dict[int, tuple[float, float]] = {}
+    lanes: dict[int, dict] = {}
+    seen_way = False
+    for el in root:
+        assert el.tag in ("node", "way")
+        if el.tag == "node":
+            assert not seen_way, "nodes must come before ways"
+            nodes[int(el.attrib["id"])] = (float(el.attrib["x"]), float(el.attrib["y"]))
+            continue
+        seen_way = True
+        lane: dict = {"pred": [], "succ": [], "pts": []}
+        for child in el:
+            first = list(child.attrib)[0]
+            if first == "k":
+                assert list(child.attrib) == ["k", "v"]
+                k, v = child.attrib["k"], child.attrib["v"]
+                if k in ("predecessor", "successor"):
+                    lane["pred" if k == "predecessor" else "succ"].append(int(v))
+                else:
+                    assert k not in lane, f"repeated unique key {k}"
+                    lane[k] = v
+            else:
+                assert first == "ref"
+                lane["pts"].append(nodes[int(child.attrib["ref"])])
+        for key in ("has_traffic_control", "is_intersection"):
+            assert lane[key] in ("True", "False")
+        assert lane["turn_direction"] in ("NONE", "LEFT", "RIGHT")
+        for key in ("l_neighbor_id", "r_neighbor_id"):
+            assert lane[key] == "None" or lane[key].isdigit()
+        lane["pts"] = np.array(lane["pts"])
+        lanes[int(el.attrib["lane_id"])] = lane
+    return lanes
+
+
+def read_csv(path: Path) -> pd.DataFrame:
+    return pd.read_csv(path, dtype={"TIMESTAMP": "float64", "TRACK_ID": str, "OBJECT_TYPE": str,
+                                    "X": "float64", "Y": "float64", "CITY_NAME": str})
+
+
+def csv_tracks(df: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """positions [N, S, 2] (NaN unobserved), valid [N, S], object types, on the rank-of-timestamp grid."""
+    steps = np.searchsorted(np.unique(df.TIMESTAMP.to_numpy()), df.TIMESTAMP.to_numpy())
+    ids = sorted(df.TRACK_ID.unique())
+    row = np.searchsorted(ids, df.TRACK_ID.to_numpy())
+    pos = np.full((len(ids), steps.max() + 1, 2), np.nan)
+    pos[row, steps] = df[["X", "Y"]].to_numpy()
+    types = df.groupby("TRACK_ID").OBJECT_TYPE.first().loc[ids].tolist()
+    return pos, ~np.isnan(pos[..., 0]), types
+
+
+def av2_tracks(df: pd.DataFrame, steps: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    ids = sorted(df.track_id.unique())
+    row = np.searchsorted(ids, df.track_id.to_numpy())
+    pos = np.full((len(ids), steps, 2), np.nan)
+    pos[row, df.timestep.to_numpy()] = df[["position_x", "position_y"]].to_numpy()
+    types = df.groupby("track_id").object_type.first().loc[ids].tolist()
+    return pos, ~np.isnan(pos[..., 0]), types
+
+
+def dense_tree(lines: list[np.ndarray], step: float = 0.25) -> cKDTree:
+    """KD-tree over centerlines densified to ``step`` m (distance to the polyline, not its vertices)."""
+    out = []
+    for line in lines:
+        for a, b in zip(line[:-1], line[1:]):
+            n = max(2, int(np.ceil(np.linalg.norm(b - a) / step)) + 1)
+            out.append(a + np.linspace(0, 1, n)[:, None] * (b - a))
+    return cKDTree(np.concatenate(out))
+
+
+def check_motion(pos: np.ndarray, valid: np.ndarray, types: list[str], tree: cKDTree,
+                 vehicle_types: set[str]) -> None:
+    """No teleporting, bounded acceleration, moving vehicles close to a centerline."""
+    for p, v, kind in zip(pos, valid, types):
+        pair = v[1:] & v[:-1]
+        vel = np.diff(p, axis=0) / DT
+        speed = np.linalg.norm(vel, axis=1)[pair]
+        assert speed.size == 0 or speed.max() <= 40.0
+        # 1 s windows: raw 0.1 s second differences are dominated by the few-cm position noise
+        win = pair[10:] & pair[:-10]
+        acc = np.linalg.norm(vel[10:] - vel[:-10], axis=1)[win] / 1.0
+        assert acc.size == 0 or acc.max() <= 10.0, f"{kind}: acceleration {acc.max():.1f} m/s²"
+        q = p[v]
+        if kind in vehicle_types and len(q) > 1 and np.linalg.norm(q - q[0], axis=1).max() >= 1.0:
+            dist, _ = tree.query(q)
+            assert dist.max() < 3.0, f"moving {kind} {dist.max():.2f} m from the nearest centerline"
+
+
+# ------------------------------------------------------------------------------------------------
+# AV1
+# ------------------------------------------------------------------------------------------------
+def test_av1_layout(av1_dir: Path) -> None:
+    assert sorted(p.name for p in av1_dir.iterdir()) == ["map_files", "test_obs", "train", "val"]
+    assert sorted(p.name for p in (av1_dir / "map_files").iterdir()) == [
+        "SYN_10000_halluc_bbox_table.npy", "SYN_10000_tableidx_to_laneid_map.json",
+        "pruned_argoverse_SYN_10000_vector_map.xml"]
+    counts = {s: len(list((av1_dir / s / "data").glob("*.csv"))) for s in ("train", "val", "test_obs")}
+    assert counts == {"train": 6, "val": 3, "test_obs": 3}
+    stems = [int(p.stem) for p in av1_dir.glob("*/data/*.csv")]
+    assert sorted(stems) == list(range(1, 13))
+    assert not list(av1_dir.rglob("*.tmp"))
+
+
+def test_av1_map_schema_and_topology(av1_dir: Path) -> None:
+    mdir = av1_dir / "map_files"
+    lanes = parse_av1_xml(mdir / "pruned_argoverse_SYN_10000_vector_map.xml")
+    table = np.load(mdir / "SYN_10000_halluc_bbox_table.npy")
+    index = json.loads((mdir / "SYN_10000_tableidx_to_laneid_map.json").read_text())
+    assert table.dtype == np.float64 and table.shape == (len(lanes), 4)
+    assert [index[str(i)] for i in range(len(lanes))] == list(lanes)
+    for row, (lane_id, lane) in zip(table, lanes.items()):
+        pts = lane["pts"]
+        assert pts.shape == (10, 2)
+        assert np.allclose(row, [*(pts.min(0) - 1.9), *(pts.max(0) + 1.9)])
+        for s in lane["succ"]:
+            assert lane_id in lanes[s]["pred"]
+            assert np.linalg.norm(lanes[s]["pts"][0] - pts[-1]) < 1e-5
+        for key in ("l_neighbor_id", "r_neighbor_id"):
+            if lane[key] != "None":
+                assert int(lane[key]) in lanes
+    values = lambda k: {lane[k] for lane in lanes.values()}  # noqa: E731
+    assert values("turn_direction") == {"NONE", "LEFT", "RIGHT"}
+    assert values("is_intersection") == values("has_traffic_control") == {"True", "False"}
+    assert sum(lane["l_neighbor_id"] != "None" for lane in lanes.values()) > len(lanes) // 10
+    assert max(len(lane["succ"]) for lane in lanes.values()) >= 3  # left / straight / right
+    lengths = [np.linalg.norm(np.diff(lane["pts"], axis=0), axis=1).sum() for lane in lanes.values()]
+    assert 5.0 < np.median(lengths) < 40.0
+
+
+def test_av1_csvs(av1_dir: Path) -> None:
+    lanes = parse_av1_xml(av1_dir / "map_files" / "pruned_argoverse_SYN_10000_vector_map.xml")
+    tree = dense_tree([lane["pts"] for lane in lanes.values()])
+    for path in sorted(av1_dir.glob("*/data/*.csv")):
+        text = path.read_text()
+        assert text.startswith("TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n")
+        df = read_csv(path)
+        stamps = np.unique(df.TIMESTAMP)
+        assert len(stamps) == (20 if path.parts[-3] == "test_obs" else 50)
+        assert stamps[0] > 3e8 and np.allclose(np.diff(stamps), 0.1, atol=1e-5)
+        assert (df.CITY_NAME == "SYN").all()
+        assert df.TRACK_ID.map(UUID_TRACK.match).all()
+        pos, valid, types = csv_tracks(df)
+        assert types.count("AGENT") == 1 and types.count("AV") == 1
+        assert set(types) <= {"AGENT", "AV", "OTHERS"}
+        assert 5 <= len(types) <= 100
+        ids = sorted(df.TRACK_ID.unique())
+        assert ids[types.index("AV")] == "00000000-0000-0000-0000-000000000000"
+        focal = types.index("AGENT")
+        assert valid[focal].all() and valid[types.index("AV")].all()
+        assert np.linalg.norm(pos[focal, -1] - pos[focal, 0]) > 3.0
+        assert (~valid.all(axis=1)).any(), "some tracks should start late or end early"
+        check_motion(pos, valid, types, tree, {"AGENT", "AV", "OTHERS"})
+
+
+def test_av1_focal_agents_often_turn(tmp_path: Path) -> None:
+    generate("av1", tmp_path, 40, seed=11, splits={"train": 1.0}, city_grid=8)
+    turns = 0
+    for path in (tmp_path / "train" / "data").glob("*.csv"):
+        df = read_csv(path)
+        f = df[df.OBJECT_TYPE == "AGENT"][["X", "Y"]].to_numpy()
+        h0, h1 = f[5] - f[0], f[-1] - f[-6]
+        change = np.angle(np.exp(1j * (np.arctan2(h1[1], h1[0]) - np.arctan2(h0[1], h0[0]))))
+        turns += abs(change) > np.radians(30)
+    assert 0.1 <= turns / 40 <= 0.8
+
+
+# ------------------------------------------------------------------------------------------------
+# AV2
+# ------------------------------------------------------------------------------------------------
+def _scenario_dirs(root: Path, split: str) -> list[Path]:
+    return sorted(p for p in (root / split).iterdir() if p.is_dir())
+
+
+def test_av2_layout(av2_dir: Path) -> None:
+    assert sorted(p.name for p in av2_dir.iterdir()) == ["test", "train", "val"]
+    assert {s: len(_scenario_dirs(av2_dir, s)) for s in ("train", "val", "test")} == {
+        "train": 6, "val": 3, "test": 3}
+    for split in ("train", "val", "test"):
+        for d in _scenario_dirs(av2_dir, split):
+            assert UUID.match(d.name)
+            assert sorted(p.name for p in d.iterdir()) == [
+                f"log_map_archive_{d.name}.json", f"scenario_{d.name}.parquet"]
+
+
+def test_av2_parquet_schema_and_tracks(av2_dir: Path) -> None:
+    kinds: set[str] = set()
+    for split in ("train", "val", "test"):
+        for d in _scenario_dirs(av2_dir, split):
+            table = pq.read_table(d / f"scenario_{d.name}.parquet")
+            assert [(f.name, str(f.type)) for f in table.schema] == AV2_COLUMNS
+            df = table.to_pandas()
+            assert (df.scenario_id == d.name).all() and (df.num_timestamps == 110).all()
+            assert np.isclose(df.end_timestamp[0] - df.start_timestamp[0], 109e8)
+            assert (df.observed == (df.timestep < 50)).all()
+            assert df.timestep.max() == (49 if split == "test" else 109)
+            assert df.object_category.isin([0, 1, 2, 3]).all()
+            cat = df.groupby("track_id").object_category.first()
+            focal = df.focal_track_id[0]
+            assert (cat == 3).sum() == 1 and cat[focal] == 3 and "AV" in cat.index
+            fdf = df[df.track_id == focal]
+            assert len(fdf) == df.timestep.max() + 1 and (fdf.object_type == "vehicle").all()
+            order = list(dict.fromkeys(df.track_id))
+            assert order == sorted(order)
+            for _, g in df.groupby("track_id"):
+                assert (np.diff(g.timestep.to_numpy()) == 1).all()  # contiguous, increasing
+            kinds |= set(df.object_type)
+    assert {"vehicle", "pedestrian"} <= kinds
+    assert kinds <= {"vehicle", "pedestrian", "cyclist", "bus", "static"}
+
+
+def test_av2_maps_and_motion(av2_dir: Path) -> None:
+    for d in _scenario_dirs(av2_dir, "train") + _scenario_dirs(av2_dir, "val"):
+        doc = json.loads((d / f"log_map_archive_{d.name}.json").read_text())
+        assert list(doc) == ["drivable_areas", "lane_segments", "pedestrian_crossings"]
+        lanes = doc["lane_segments"]
+        assert 30 <= len(lanes) <= 400
+        lines = []
+        for key, lane in lanes.items():
+            assert sorted(lane) == ["centerline", "id", "is_intersection", "lane_type", "left_lane_boundary",
+                                    "left_lane_mark_type", "left_neighbor_id", "predecessors",
+                                    "right_lane_boundary", "right_lane_mark_type", "right_neighbor_id",
+                                    "successors"]
+            assert int(key) == lane["id"] and lane["lane_type"] == "VEHICLE"
+            assert {lane["left_lane_mark_type"], lane["right_lane_mark_type"]} <= MARKS
+            for nb in (lane["left_neighbor_id"], lane["right_neighbor_id"]):
+                assert nb is None or str(nb) in lanes
+            assert len(lane["left_lane_boundary"]) >= 2 and len(lane["right_lane_boundary"]) >= 2
+            lines.append(np.array([[p["x"], p["y"]] for p in lane["centerline"]]))
+        assert any(lane["is_intersection"] for lane in lanes.values())
+        for area in doc["drivable_areas"].values():
+            assert len(area["area_boundary"]) >= 3
+        for walk in doc["pedestrian_crossings"].values():
+            assert len(walk["edge1"]) == len(walk["edge2"]) == 2
+        df = pq.read_table(d / f"scenario_{d.name}.parquet").to_pandas()
+        pos, valid, types = av2_tracks(df, 110)
+        check_motion(pos, valid, types, dense_tree(lines), {"vehicle", "bus"})
+
+
+# ------------------------------------------------------------------------------------------------
+# determinism, splits, CLI
+# ------------------------------------------------------------------------------------------------
+def _digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("fmt", ["av1", "av2"])
+def test_same_seed_same_bytes(tmp_path: Path, fmt: str) -> None:
+    generate(fmt, tmp_path / "a", 6, seed=5, city_grid=6)
+    generate(fmt, tmp_path / "b", 6, seed=5, city_grid=6)
+    generate(fmt, tmp_path / "c", 6, seed=6, city_grid=6)
+    a, b, c = (_digest(tmp_path / k) for k in "abc")
+    assert a == b
+    scenes = [k for k in a if k.endswith((".csv", ".parquet"))]
+    assert len(scenes) == 6
+    if fmt == "av1":  # same file names, different contents
+        assert all(a[k] != c[k] for k in scenes)
+    else:  # scenario ids come from the seed
+        assert not set(scenes) & set(c)
+
+
+def test_parallel_matches_serial(tmp_path: Path) -> None:
+    generate("av2", tmp_path / "serial", 8, seed=2, city_grid=6)
+    generate("av2", tmp_path / "parallel", 8, seed=2, city_grid=6, workers=2)
+    assert _digest(tmp_path / "serial") == _digest(tmp_path / "parallel")
+
+
+def test_split_counts() -> None:
+    assert split_counts(10, {"train": 0.8, "val": 0.1, "test": 0.1}) == {"train": 8, "val": 1, "test": 1}
+    assert sum(split_counts(7, {"train": 1, "val": 1, "test": 1}).values()) == 7
+    with pytest.raises(ValueError):
+        generate("av1", "/nonexistent", 1, 0, splits={"holdout": 1.0})
+
+
+def test_cli(tmp_path: Path) -> None:
+    rc = main_synth(["--format", "av1", "--out", str(tmp_path), "--scenes", "3", "--seed", "1",
+                     "--splits", "train=2,val=1", "--city-grid", "5"])
+    assert rc == 0
+    assert len(list((tmp_path / "train" / "data").glob("*.csv"))) == 2
+    assert len(list((tmp_path / "val" / "data").glob("*.csv"))) == 1
+    with pytest.raises(SystemExit):
+        main_synth(["--format", "av3", "--out", str(tmp_path), "--scenes", "1"])
