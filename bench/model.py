@@ -3,11 +3,13 @@
     python bench/model.py [--threads 2] [--iters 5] [--real]
 
 Scenes come from tests/graphs.random_scene sized like real scenes (AV1: 17 agents, 1,100 lane
-nodes; AV2: 40 agents, 500 lane nodes), or from the data package with ``--real`` (optional).
+nodes; AV2: 40 agents, 500 lane nodes), or, with ``--real [DIR]``, the AV1 presets use the real
+AV1 sample CSVs under DIR/argoverse1 (default ../shared/data) built by proin_pyg.data.
 """
 from __future__ import annotations
 
 import argparse
+import ctypes
 import statistics
 import sys
 import time
@@ -38,9 +40,35 @@ PRESETS: dict[str, tuple[dict, dict]] = {
 }
 
 
-def scenes(kw: dict, count: int, real: bool) -> list[HeteroData]:
-    if real:
-        raise SystemExit("--real: the data package does not provide datasets yet")
+def keep_freed_memory(threshold: int = 1 << 30) -> bool:
+    """Let glibc reuse freed blocks up to ``threshold`` bytes instead of unmapping them.
+
+    Per-edge activations of a batch are 100+ MB each; served by mmap, each is page-faulted in
+    again on every use, which costs about as much as the op itself.
+    """
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(-3, threshold)) and bool(mallopt(-1, 2 * threshold))  # MMAP, TRIM
+
+
+def real_av1_scenes(root: Path, count: int) -> list[HeteroData]:
+    """AV1 sample CSVs under ``root`` built by the data package, cycled to ``count`` scenes."""
+    from proin_pyg.data.scene import build_av1_scene
+    from proin_pyg.data.transforms import InteractionGraph
+
+    files = sorted(root.glob("*/*.csv")) + sorted(root.glob("*/data/*.csv"))
+    if not files:
+        raise SystemExit(f"--real: no AV1 CSVs under {root}")
+    transform = InteractionGraph()
+    built = [transform(build_av1_scene(f, root / "map_files")) for f in files[:count]]
+    return [built[i % len(built)] for i in range(count)]
+
+
+def scenes(kw: dict, count: int, real: Path | None) -> list[HeteroData]:
+    if real is not None and kw["hist"] == 20:
+        return real_av1_scenes(real / "argoverse1", count)
     sizes = [(max(1, kw["num_agents"] + d), max(10, kw["num_lanes"] + 10 * d))
              for d in (-4, -2, 0, 2, 4)]  # a little size variation around the typical scene
     out = []
@@ -50,9 +78,9 @@ def scenes(kw: dict, count: int, real: bool) -> list[HeteroData]:
     return out
 
 
-def bench_train(model: ProIn, batch: HeteroData, iters: int) -> float:
-    """Scenes per second of forward + backward + Adam step."""
-    opt = torch.optim.Adam(model.parameters(), 1e-3)
+def bench_train(model: ProIn, batch: HeteroData, iters: int) -> tuple[float, float]:
+    """Scenes per second of forward + backward + Adam step: (median, best iteration)."""
+    opt = torch.optim.Adam(model.parameters(), 1e-3, foreach=True)
     model.train()
     times = []
     for it in range(iters + 1):
@@ -65,13 +93,13 @@ def bench_train(model: ProIn, batch: HeteroData, iters: int) -> float:
         opt.step()
         if it:  # first iteration is warm-up
             times.append(time.perf_counter() - t0)
-    return batch.num_graphs / statistics.median(times)
+    return batch.num_graphs / statistics.median(times), batch.num_graphs / min(times)
 
 
 @torch.no_grad()
 def bench_infer(model: ProIn, data: list[HeteroData], batch: HeteroData, iters: int
                 ) -> tuple[float, float, float]:
-    """(batch-1 p50 ms, batch-1 p90 ms, batch-32 median ms)."""
+    """(batch-1 p50 ms, batch-1 p90 ms, batch-1 best ms, batch-32 median ms)."""
     model.eval()
     single = []
     for i in range(max(iters * 4, 20) + 2):
@@ -86,7 +114,7 @@ def bench_infer(model: ProIn, data: list[HeteroData], batch: HeteroData, iters: 
         model(batch)
         if i:
             full.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(single), q[8], statistics.median(full)
+    return statistics.median(single), q[8], min(single), statistics.median(full)
 
 
 def edge_summary(batch: HeteroData) -> str:
@@ -103,28 +131,34 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--real", action="store_true")
+    ap.add_argument("--real", nargs="?", const=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+                    default=None, help="use the real AV1 samples in this folder (AV2 stays random)")
     ap.add_argument("--only", default=None, help="run one preset (substring match)")
+    ap.add_argument("--no-mallopt", action="store_true", help="keep glibc's default mmap threshold")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    mallopt = False if args.no_mallopt else keep_freed_memory()
     rows = []
     for name, (model_kw, scene_kw) in PRESETS.items():
         if args.only and args.only not in name:
             continue
         torch.manual_seed(0)
         model = ProIn(**model_kw)
-        data = scenes(scene_kw, args.batch, args.real)
+        data = scenes(scene_kw, args.batch, Path(args.real) if args.real else None)
         batch = next(iter(DataLoader(data, batch_size=args.batch)))
         print(f"{name}: {edge_summary(batch)}", flush=True)
-        train = bench_train(model, batch, args.iters)
-        p50, p90, b32 = bench_infer(model, data, batch, args.iters)
+        train, train_best = bench_train(model, batch, args.iters)
+        p50, p90, best, b32 = bench_infer(model, data, batch, args.iters)
         params = sum(p.numel() for p in model.parameters())
-        rows.append((name, train, p50, p90, b32, params))
-    print(f"\ntorch {torch.__version__}, {args.threads} threads, batch {args.batch}")
+        rows.append((name, train, train_best, p50, p90, best, b32, params))
+    print(f"\ntorch {torch.__version__}, {args.threads} threads, batch {args.batch}, "
+          f"mallopt {'on' if mallopt else 'off'}, {'real AV1' if args.real else 'random'} scenes "
+          "(median; best iteration in brackets)")
     print(f"| preset | train scenes/s | b1 p50 ms | b1 p90 ms | b{args.batch} ms | params |")
     print("|---|---|---|---|---|---|")
-    for name, train, p50, p90, b32, params in rows:
-        print(f"| {name} | {train:.1f} | {p50:.1f} | {p90:.1f} | {b32:.0f} | {params / 1e6:.2f} M |")
+    for name, train, train_best, p50, p90, best, b32, params in rows:
+        print(f"| {name} | {train:.1f} ({train_best:.1f}) | {p50:.1f} ({best:.1f}) | {p90:.1f} | "
+              f"{b32:.0f} | {params / 1e6:.2f} M |")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ DT = 0.1
 
 
 def shared_data() -> Path:
+    """Folder of the real samples (``PROIN_SHARED_DATA`` or ``<repo>/../shared/data``)."""
     return Path(os.environ.get("PROIN_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
@@ -55,7 +56,9 @@ def track_stats(tr: Tracks) -> dict[str, list[float]]:
 
 
 def summarise(rows: Iterable[tuple[Tracks, tuple[int, int]]]) -> dict[str, float]:
-    acc: dict[str, list[float]] = {"speed": [], "stationary": [], "turn": [], "agents": [], "lanes": [], "segs": []}
+    """Aggregate per-scene statistics into the table row of one data set."""
+    keys = ("speed", "stationary", "turn", "agents", "lanes", "segs")
+    acc: dict[str, list[float]] = {k: [] for k in keys}
     for tr, (lanes, segs) in rows:
         for k, v in track_stats(tr).items():
             acc[k] += v
@@ -65,11 +68,13 @@ def summarise(rows: Iterable[tuple[Tracks, tuple[int, int]]]) -> dict[str, float
     return {
         "scenes": len(acc["agents"]), "agents": np.mean(acc["agents"]), "lanes100": np.mean(acc["lanes"]),
         "segs100": np.mean(acc["segs"]), "v_mean": sp.mean(), "v_p50": np.percentile(sp, 50),
-        "v_p90": np.percentile(sp, 90), "turn": np.mean(acc["turn"]), "stationary": np.mean(acc["stationary"]),
+        "v_p90": np.percentile(sp, 90), "turn": np.mean(acc["turn"]),
+        "stationary": np.mean(acc["stationary"]),
     }
 
 
 def av1_rows(csvs: list[Path], map_dir: Path) -> Iterable[tuple[Tracks, tuple[int, int]]]:
+    """(tracks, lane counts) of AV1 CSVs, read with the project reader."""
     for f in csvs:
         tr = read_av1_csv(f)
         city = load_city_map(map_dir, tr.city)
@@ -77,6 +82,7 @@ def av1_rows(csvs: list[Path], map_dir: Path) -> Iterable[tuple[Tracks, tuple[in
 
 
 def av2_rows(folders: list[Path]) -> Iterable[tuple[Tracks, tuple[int, int]]]:
+    """(tracks, lane counts) of AV2 scenario folders, read with the project readers."""
     for d in folders:
         tr = read_av2_scenario(next(d.glob("scenario_*.parquet")))
         lanes, _ = read_av2_map(next(d.glob("log_map_archive_*.json")))
@@ -92,6 +98,7 @@ def timed_generate(fmt: str, out: Path, scenes: int, seed: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Generate, read everything back and print the table and the generation speed."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scenes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)

@@ -287,3 +287,14 @@ def test_datamodule(av2_tmp: Path) -> None:
     plain = Argoverse2Dataset(av2_tmp, "val", log=False)[0]  # (keep the graph: stores hold weakrefs)
     assert torch.equal(val["agent"].pos[: plain["agent"].num_nodes], plain["agent"].pos)
     assert next(iter(dm.predict_dataloader()))["agent"].y_valid.any().item() is False
+
+
+def test_datamodule_worker_loader(av2_tmp: Path) -> None:
+    from proin_pyg.data import keep_freed_memory
+
+    assert keep_freed_memory() in (True, False)
+    dm = ScenarioDataModule(dataset_class="av2", root=str(av2_tmp), batch_size=2, num_workers=1,
+                            train_split=None, test_split=None)
+    dm.setup("validate")
+    batches = list(dm.val_dataloader())
+    assert sum(b.num_graphs for b in batches) == 2

@@ -11,6 +11,7 @@ from torch_geometric.utils import scatter, softmax
 from graphs import random_scene
 from proin_pyg.nn import InteractionConv, LaneConv, ProIn, ProInOutput
 from proin_pyg.nn.laneconv import lane_relations, stack_relations
+from proin_pyg.nn.sparse import EdgeSet
 
 HID = 32
 
@@ -166,6 +167,23 @@ def test_split_phi2_matches_naive(src_dim, dst_dim):
         torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-4)
         torch.testing.assert_close(alpha, ref_alpha, atol=1e-6, rtol=1e-4)
         torch.testing.assert_close(out[10], conv.w2(x_dst[10]))  # no neighbours: a_i W2
+
+
+def test_shared_edge_features_match_plain():
+    torch.manual_seed(0)
+    conv = InteractionConv(16, 16, hidden=32)
+    k, n = 3, 5
+    pair = torch.randperm(20 * n)[:40]  # distinct (lane, agent) pairs
+    l2a = torch.stack([pair // n, pair % n])
+    l2m = torch.stack([l2a[0].repeat_interleave(k), (l2a[1] * k).repeat_interleave(k) + torch.arange(k).repeat(40)])
+    perm = torch.randperm(l2m.size(1))
+    l2m, attr = l2m[:, perm], (torch.randn(40, 2).repeat_interleave(k, 0))[perm]
+    x_src, x_dst = torch.randn(20, 16), torch.randn(n * k, 16)
+    ref = conv(x_src, x_dst, l2m, attr, fast=False)
+    edges = EdgeSet(l2m, 20, n * k)
+    edges.share_edge_features(edges.src * n + edges.dst // k)
+    assert edges.group_first.numel() < l2m.size(1)
+    torch.testing.assert_close(conv(x_src, x_dst, l2m, attr, edges=edges), ref, atol=1e-5, rtol=1e-5)
 
 
 def test_fast_paths_match_reference_gradients():

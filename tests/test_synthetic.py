@@ -133,6 +133,10 @@ def check_motion(pos: np.ndarray, valid: np.ndarray, types: list[str], tree: cKD
         vel = np.diff(p, axis=0) / DT
         speed = np.linalg.norm(vel, axis=1)[pair]
         assert speed.size == 0 or speed.max() <= 40.0
+        # consecutive steps: loose, since a few cm of noise alone gives ~2-3 m/s² per 0.1 s step
+        pair2 = pair[1:] & pair[:-1]
+        raw = np.linalg.norm(vel[1:] - vel[:-1], axis=1)[pair2] / DT
+        assert raw.size == 0 or raw.max() <= 40.0, f"{kind}: step acceleration {raw.max():.1f} m/s²"
         # 1 s windows: raw 0.1 s second differences are dominated by the few-cm position noise
         win = pair[10:] & pair[:-10]
         acc = np.linalg.norm(vel[10:] - vel[:-10], axis=1)[win] / 1.0

@@ -10,11 +10,26 @@ import sys
 from collections.abc import Callable, Sequence
 
 from lightning.pytorch import LightningDataModule, LightningModule
-from lightning.pytorch.cli import LightningCLI
+from jsonargparse import ActionYesNo
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 
 class ProInCLI(LightningCLI):
-    """LightningCLI with the model and the data module chosen by ``class_path``."""
+    """LightningCLI with the model and the data module chosen by ``class_path``.
+
+    Adds ``test_after_fit`` (YAML ``test_after_fit: true`` or ``--test_after_fit``): after ``fit``,
+    run ``test`` with the best checkpoint, which writes ``test_metrics.json``.
+    """
+
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        parser.add_argument("--test_after_fit", action=ActionYesNo, default=False,
+                            help="after fit, test the best checkpoint (writes test_metrics.json)")
+
+    def after_fit(self) -> None:
+        if not self.config[self.subcommand].get("test_after_fit"):
+            return
+        best = getattr(self.trainer.checkpoint_callback, "best_model_path", "")
+        self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None)
 
 
 def _synth(argv: Sequence[str]) -> int:

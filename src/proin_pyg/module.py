@@ -20,6 +20,7 @@ from torchmetrics import MetricCollection
 
 from proin_pyg.checks import non_finite_inputs, scenario_names
 from proin_pyg.ensemble import ensemble_heads
+from proin_pyg.io.frames import to_world_batched
 from proin_pyg.losses import ProInLoss
 from proin_pyg.metrics import BranchStats, format_branch_table, forecasting_metric_collection
 from proin_pyg.schedule import PAPER_LR_SCHEDULE, PAPER_STAGE2_START, lr_at, validate_schedule
@@ -37,17 +38,6 @@ def focal_predictions(batch: HeteroData, traj: Tensor, prob: Tensor) -> tuple[Te
     """
     focal = batch["agent"].is_focal
     return traj[focal], prob[focal], batch["agent"].y[focal]
-
-
-def to_world(traj: Tensor, origin: Tensor, rotation: Tensor) -> Tensor:
-    """Scene frame -> city frame: ``world = scene @ rotation.T + origin``.
-
-    Args:
-        traj: [B, ..., 2]; origin: [B, 2]; rotation: [B, 2, 2].
-    """
-    flat = traj.reshape(traj.shape[0], -1, 2)
-    world = torch.bmm(flat, rotation.transpose(1, 2)) + origin[:, None, :]
-    return world.reshape(traj.shape)
 
 
 class ProInModule(LightningModule):
@@ -138,7 +128,7 @@ class ProInModule(LightningModule):
             for name, value in head_terms.items():
                 terms[name] = terms.get(name, 0.0) + value / out.traj.shape[0]
         bsz = batch.num_graphs if hasattr(batch, "num_graphs") else 1
-        self.log_dict({f"train_{k}": v.detach() for k, v in terms.items()}, batch_size=bsz, prog_bar=False)
+        self.log_dict({f"train_{k}": v.detach() for k, v in terms.items() if k != "loss"}, batch_size=bsz)
         self.log("train_loss", terms["loss"].detach(), batch_size=bsz, prog_bar=True)
         self.log("stage", float(self.stage), batch_size=bsz)
         return terms["loss"]
@@ -197,7 +187,7 @@ class ProInModule(LightningModule):
         """Focal-agent forecasts in the city frame: one entry per scene of the batch."""
         traj, prob = self.predict_modes(batch)
         traj, prob, _ = focal_predictions(batch, traj, prob)
-        world = to_world(traj, batch.origin.to(traj), batch.rotation.to(traj))
+        world = to_world_batched(traj.double(), batch.origin.double(), batch.rotation.double())
         focal = batch["agent"].is_focal.nonzero().flatten().tolist()
         track_ids = [tid for ids in _as_lists(batch["agent"].track_id) for tid in ids]
         return {

@@ -1,5 +1,5 @@
 """Scenario graphs (docs/schema.md), their builders, storage, datasets, transforms and data module."""
-from .datamodule import ScenarioDataModule, resolve_dataset_class
+from .datamodule import ScenarioDataModule, keep_freed_memory, resolve_dataset_class
 from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
 from .errors import ScenarioError
 from .scene import (AV1_AGENT_TYPES, AV1_LANE_FEATURES, AV2_AGENT_TYPES, AV2_LANE_FEATURES,
@@ -14,5 +14,5 @@ __all__ = [
     "Argoverse1Dataset", "Argoverse2Dataset", "InteractionGraph", "RandomFlip",
     "RandomHistoryMask", "ScenarioDataModule", "ScenarioDataset", "ScenarioError",
     "ScenarioGraph", "build_av1_scene", "build_av2_scene", "build_scene", "decode_scene",
-    "encode_scene", "load_scene", "resolve_dataset_class", "save_scene",
+    "encode_scene", "keep_freed_memory", "load_scene", "resolve_dataset_class", "save_scene",
 ]

@@ -14,6 +14,8 @@ Example YAML (``data:`` section of a LightningCLI config)::
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import importlib
 from typing import Any
 
@@ -23,6 +25,23 @@ from torch_geometric.transforms import BaseTransform, Compose
 
 from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
 from .transforms import InteractionGraph, RandomFlip, RandomHistoryMask
+
+def keep_freed_memory(worker_id: int | None = None) -> bool:
+    """Make glibc keep freed memory in the process (``worker_init_fn`` of the loaders).
+
+    Batches allocate several MB of fresh tensors each; by default glibc serves those with mmap
+    and unmaps them on free, so every batch page-faults its memory in again (about a quarter of
+    the collation time). Raising the mmap and trim thresholds keeps that memory reused instead.
+    Returns False (and changes nothing) where glibc's ``mallopt`` is unavailable.
+    """
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(mallopt(m_mmap_threshold, 256 << 20)) and bool(mallopt(m_trim_threshold, 512 << 20))
+
 
 _DATASETS: dict[str, type[ScenarioDataset]] = {
     "Argoverse1Dataset": Argoverse1Dataset, "argoverse1": Argoverse1Dataset, "av1": Argoverse1Dataset,
@@ -130,9 +149,11 @@ class ScenarioDataModule(L.LightningDataModule):
 
     def prepare_data(self) -> None:
         """Process every configured split once (Lightning calls this on one process only)."""
-        for stage in ("train", "val", "test"):
-            if self._split(stage)[0] is not None:
-                split, subset = self._split(stage)
+        done = set()
+        for stage in ("train", "val", "test", "predict"):
+            split, subset = self._split(stage)
+            if split is not None and (split, subset) not in done:
+                done.add((split, subset))
                 self.dataset_cls(**self._dataset_kwargs(split, subset, None))
 
     def setup(self, stage: str | None = None) -> None:
@@ -149,6 +170,7 @@ class ScenarioDataModule(L.LightningDataModule):
         return DataLoader(self.dataset(stage), batch_size=hp.batch_size, shuffle=shuffle,
                           num_workers=hp.num_workers, pin_memory=hp.pin_memory,
                           persistent_workers=hp.persistent_workers and hp.num_workers > 0,
+                          worker_init_fn=keep_freed_memory if hp.num_workers > 0 else None,
                           drop_last=False)
 
     def train_dataloader(self) -> DataLoader:

@@ -70,6 +70,8 @@ def _process_one(task: tuple[Callable[..., ScenarioGraph], str, str, dict[str, A
         data = build(raw, **kwargs)
     except ScenarioError as exc:
         return raw, exc.problem, 0, time.perf_counter() - start
+    except Exception as exc:  # a bug, not a bad input: fail, naming the file
+        raise RuntimeError(f"{raw}: processing failed: {type(exc).__name__}: {exc}") from exc
     if pre_transform is not None:
         data = pre_transform(data)
     nbytes = save_scene(data, out)

@@ -36,6 +36,7 @@ may lose the newest files, which a resumed run rebuilds).
 """
 from __future__ import annotations
 
+import copy
 import json
 import os
 import re
@@ -281,6 +282,8 @@ def _view(buf: bytearray, base: int, part: list[Any]) -> np.ndarray:
 
 
 _TORCH_DTYPES: dict[str, torch.dtype] = {}
+_NUMPY_CASTS = {name: np.dtype(name) for name in
+                ("int64", "int32", "int16", "uint8", "int8", "float32", "float64")}
 
 
 def _torch_dtype(name: str) -> torch.dtype:
@@ -294,6 +297,9 @@ def _torch_dtype(name: str) -> torch.dtype:
 
 def _tensor(arr: np.ndarray, dtype: str) -> Tensor:
     """Torch tensor of ``arr`` cast to ``dtype`` (no copy when it already matches)."""
+    cast = _NUMPY_CASTS.get(dtype)
+    if cast is not None and arr.dtype != cast:
+        return torch.from_numpy(arr.astype(cast))  # numpy's cast is cheaper for small arrays
     target = _torch_dtype(dtype)
     t = torch.from_numpy(arr)
     return t if t.dtype == target else t.to(target)
@@ -398,23 +404,38 @@ def decode_scene(buf: bytes | bytearray, cls: type[HeteroData] | None = None) ->
     return _assemble(entries, values, cls or _scenario_graph())
 
 
+_TEMPLATES: dict[tuple, HeteroData] = {}
+
+
+def _template(cls: type[HeteroData], keys: tuple) -> HeteroData:
+    """An empty graph with the stores ``keys`` (copying one is faster than creating stores)."""
+    template = _TEMPLATES.get((cls, keys))
+    if template is None:
+        template = cls()
+        for key in keys:
+            template[key]._mapping  # creates the (empty) store
+        _TEMPLATES[(cls, keys)] = template
+    return copy.copy(template)
+
+
 def _assemble(entries: list[list[Any]], values: list[Any], cls: type[HeteroData]) -> HeteroData:
     """Build the graph with stores and attributes in their original insertion order."""
-    out = cls()
-    current: Any = ()
-    mapping: dict[str, Any] = {}
+    keys: dict[Any, None] = {}
+    for entry in entries:
+        store = entry[0]
+        if store is not None:
+            keys[tuple(store) if isinstance(store, list) else store] = None
+    out = _template(cls, tuple(keys))
+    glob = out._global_store._mapping
+    stores = {key: out[key]._mapping for key in keys}
     for entry, value in zip(entries, values):
         store = entry[0]
+        # Filling the stores' mappings directly is what ``store[name] = value`` does for
+        # non-None values, without its per-attribute dispatch (a third of the decode time).
         if store is None:
-            setattr(out, entry[1], value)
-            continue
-        if store != current:
-            current = store
-            key = tuple(store) if isinstance(store, list) else store
-            # Filling the store's mapping directly is what ``store[name] = value`` does for
-            # non-None values, without its per-attribute dispatch (a third of the decode time).
-            mapping = out[key]._mapping
-        mapping[entry[1]] = value
+            glob[entry[1]] = value
+        else:
+            stores[tuple(store) if isinstance(store, list) else store][entry[1]] = value
     return out
 
 

@@ -8,10 +8,16 @@ Order (what :class:`proin_pyg.data.ScenarioDataModule` uses)::
     train:       RandomFlip -> RandomHistoryMask -> InteractionGraph
     val / test:  InteractionGraph
 
-The flip must come before the interaction edges (it would otherwise have to flip their
-``edge_attr`` too; it does, so a wrong order is still geometrically consistent, but the lane→mode
-edges copied before the flip would not be). The random transforms draw from ``torch.rand`` so that
-``lightning.seed_everything`` (and the DataLoader's per-worker seeding) controls them.
+The flip goes before the interaction edges, so that those are built in the flipped scene and
+nothing derived has to be fixed up (as a safety net the flip also negates the y of any
+``edge_attr`` [E, 2] already present, so the other order gives the same geometry). The history
+mask only touches the first steps, which the interaction edges do not read. The random transforms
+draw from ``torch.rand`` so that ``lightning.seed_everything`` (and the DataLoader's per-worker
+seeding) controls them.
+
+``AddLaneAgentEdges``' δ defaults to 6 m: LaneGCN's fixed map-to-actor distance, so that a
+stationary agent (D = 0) sees exactly the lanes LaneGCN's M2A sees, and a moving one sees a disc
+stretched ahead of it (ProIn §III-D, D = 25 steps of its current velocity).
 
 All transforms are vectorised (no Python loop over agents or lanes) and never mutate their input:
 PyG's ``BaseTransform.__call__`` hands ``forward`` a shallow copy, and tensors are replaced, never
@@ -48,10 +54,11 @@ def _radius_pairs(src_pos: np.ndarray, dst_pos: np.ndarray,
     Returns:
         (src, dst) int64 [E] each, sorted by target then source.
     """
-    dx = dst_pos[:, 0:1] - src_pos[:, 0]
-    dy = dst_pos[:, 1:2] - src_pos[:, 1]
-    dist2 = dx * dx
-    dist2 += dy * dy  # [D, S]
+    dist2 = np.subtract(dst_pos[:, 0:1], src_pos[:, 0])  # [D, S], reused in place below
+    dist2 *= dist2
+    dy = np.subtract(dst_pos[:, 1:2], src_pos[:, 1])
+    dy *= dy
+    dist2 += dy
     limit = np.square(radius)[:, None] if isinstance(radius, np.ndarray) else radius * radius
     flat = np.flatnonzero(dist2 <= limit)
     dst, src = np.divmod(flat, src_pos.shape[0])
@@ -61,14 +68,30 @@ def _radius_pairs(src_pos: np.ndarray, dst_pos: np.ndarray,
 def _set_edges(data: HeteroData, edge_type: tuple[str, str, str], src: np.ndarray, dst: np.ndarray,
                src_pos: np.ndarray, dst_pos: np.ndarray) -> None:
     """Store ``edge_index`` [2, E] and ``edge_attr`` = src_pos[src] − dst_pos[dst] (float32 [E, 2])."""
+    index = np.empty((2, src.size), dtype=np.int64)
+    index[0] = src
+    index[1] = dst
+    attr = np.take(src_pos, src, axis=0)
+    attr -= np.take(dst_pos, dst, axis=0)
     store = data[edge_type]
-    store.edge_index = torch.from_numpy(np.stack([src, dst]).astype(np.int64, copy=False))
-    attr = src_pos[src] - dst_pos[dst]
+    store.edge_index = torch.from_numpy(index)
     store.edge_attr = torch.from_numpy(attr.astype(np.float32, copy=False))
 
 
 def _np(t: Tensor) -> np.ndarray:
     return t.detach().cpu().numpy()
+
+
+def _dynamic_range(data: HeteroData, delta: float, horizon: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(agent positions [N, 2], lane positions [L, 2], centres p + D [N, 2], radii ‖D‖ + δ [N])."""
+    agent, lane = data["agent"], data["lane"]
+    x = _np(agent.x)
+    agent_pos, lane_pos = _np(agent.pos), _np(lane.pos)
+    known = x[:, -1, 2:3] * x[:, -2, 2:3] if x.shape[1] > 1 else x[:, -1, 2:3] * 0
+    shift = x[:, -1, :2] * (known * float(horizon))  # D [N, 2]
+    radius = np.sqrt((shift * shift).sum(1)) + float(delta)
+    return agent_pos, lane_pos, agent_pos + shift, radius
 
 
 def add_lane_agent_edges(data: HeteroData, delta: float, horizon: int) -> None:
@@ -79,13 +102,8 @@ def add_lane_agent_edges(data: HeteroData, delta: float, horizon: int) -> None:
     missing (the schema already zeroes that displacement; the valid flags are checked again).
     Edges are sorted by agent, then lane.
     """
-    agent, lane = data["agent"], data["lane"]
-    x = _np(agent.x)
-    agent_pos, lane_pos = _np(agent.pos), _np(lane.pos)
-    known = x[:, -1, 2:3] * x[:, -2, 2:3] if x.shape[1] > 1 else x[:, -1, 2:3] * 0
-    shift = x[:, -1, :2] * (known * float(horizon))  # D [N, 2]
-    radius = np.sqrt((shift * shift).sum(1)) + float(delta)  # [N]
-    src, dst = _radius_pairs(lane_pos, agent_pos + shift, radius)
+    agent_pos, lane_pos, centre, radius = _dynamic_range(data, delta, horizon)
+    src, dst = _radius_pairs(lane_pos, centre, radius)
     _set_edges(data, LANE_TO_AGENT, src, dst, lane_pos, agent_pos)
 
 

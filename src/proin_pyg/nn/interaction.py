@@ -87,7 +87,9 @@ class InteractionConv(MessagePassing):
         h = self.hidden
         w = self.phi2.lin1.weight  # [h, 2h + S]
         w_a, w_m = w[:, :h], w[:, h:h + self.src_channels]
-        dst_part = F.linear(self.w1(x_dst), w_a, self.phi2.lin1.bias)  # [Nd, h]
+        # a_i W1 folded into phi2's a-block, computed in one GEMM together with a_i W2
+        both = F.linear(x_dst, torch.cat([w_a @ self.w1.weight, self.w2.weight], 0))  # [Nd, 2h]
+        dst_part, self_part = both[:, :h] + self.phi2.lin1.bias, both[:, h:]
         src_part = F.linear(x_src, w_m)  # [Ns, h]
         if fast:
             if edges is None:
@@ -98,7 +100,7 @@ class InteractionConv(MessagePassing):
             out = self.propagate(edge_index, x=(src_part, dst_part), edge_attr=edge_attr,
                                  size=(x_src.size(0), x_dst.size(0)))
             alpha, self._alpha = self._alpha, None
-        out = out + self.w2(x_dst)
+        out = out + self_part
         if self.post == "lanegcn":
             out = self.post_lin_norm(self.post_lin(F.relu(self.post_norm(out))))
             out = F.relu(out + x_dst)
@@ -118,7 +120,7 @@ class InteractionConv(MessagePassing):
         l1 = self.phi3.lin1
         z = F.linear(hid, l1.weight @ w_g, l1.weight @ b_g + l1.bias)
         value = F.linear(hid, self.w3.weight @ w_g, self.w3.weight @ b_g)
-        return self.phi3.lin2(F.relu(self.phi3.norm(z))), value
+        return self.phi3.lin2(F.relu_(self.phi3.norm(z))), value
 
     def _fast(self, src_part: Tensor, dst_part: Tensor, attr: Tensor, edges: EdgeSet,
               return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
@@ -127,10 +129,10 @@ class InteractionConv(MessagePassing):
             edge_part = spmm(edges.group_op, self._edge_part(attr.index_select(0, edges.group_first)))
         else:
             edge_part = self._edge_part(attr)
-        pre = edges.gather_dst(dst_part) + edges.gather_src(src_part) + edge_part
-        logit, value = self._logit_value(F.relu(self.phi2.norm(pre)))
+        pre = edges.gather_dst(dst_part).add_(edges.gather_src(src_part)).add_(edge_part)
+        logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)))
         # the per-target max only stabilises exp (softmax is shift invariant): no gradient needed
-        e = torch.exp(logit - edges.segment_max(logit).index_select(0, edges.dst))
+        e = logit.sub_(edges.segment_max(logit).index_select(0, edges.dst)).exp_()
         den = edges.scatter_sum(e)  # [Nd, h]; >= 1 where a target has edges, 0 otherwise
         out = edges.scatter_sum(e * value) / den.clamp_min(1e-30)
         alpha = None
@@ -142,7 +144,7 @@ class InteractionConv(MessagePassing):
                 ptr: Optional[Tensor], size_i: Optional[int]) -> Tensor:
         """Reference path (``fast=False``): [E, h] messages alpha ⊙ (g W3)."""
         pre = x_i + x_j + self._edge_part(edge_attr)
-        logit, value = self._logit_value(F.relu(self.phi2.norm(pre)))
+        logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)))
         alpha = softmax(logit, index, ptr, size_i)
         self._alpha = alpha
         return alpha * value

@@ -40,7 +40,7 @@ class MLP(nn.Module):
 
     def hidden(self, x: Tensor) -> Tensor:
         """The activation before the second Linear: ReLU(LN(x W1 + b1)), [*, hidden]."""
-        return F.relu(self.norm(self.lin1(x)))
+        return F.relu_(self.norm(self.lin1(x)))
 
     def forward(self, x: Tensor) -> Tensor:
         return self.lin2(self.hidden(x))

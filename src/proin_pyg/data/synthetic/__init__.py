@@ -35,10 +35,12 @@ _CITY_STREAM = 2**31
 
 
 def _folder(fmt: str, split: str) -> str:
+    """Folder name of a split (AV1 calls the test split ``test_obs``)."""
     return "test_obs" if (fmt == "av1" and split == "test") else split
 
 
 def _spec(fmt: str) -> SceneSpec:
+    """Scenario shape of a format (AV1: 20 + 30 steps; AV2: 50 + 60 steps, vulnerable road users)."""
     if fmt == "av1":
         return SceneSpec(num_hist=20, num_future=30, agents=(20, 75))
     return SceneSpec(num_hist=50, num_future=60, agents=(15, 60), vulnerable=True,
@@ -67,6 +69,7 @@ def split_counts(num_scenes: int, splits: Mapping[str, float]) -> dict[str, int]
 
 
 def _scene_rng(fmt: str, seed: int, index: int) -> np.random.Generator:
+    """The generator of one scene: depends only on (seed, format, scene index)."""
     return np.random.default_rng([seed, _FORMAT_CODE[fmt], index])
 
 
@@ -128,7 +131,8 @@ def generate(
         av1_writer.write_map(_network(format, seed, city_grid)[0], out / "map_files")
     jobs, index = [], 0
     for split, count in split_counts(num_scenes, splits).items():
-        (out / _folder(format, split) / ("data" if format == "av1" else "")).mkdir(parents=True, exist_ok=True)
+        folder = out / _folder(format, split) / ("data" if format == "av1" else "")
+        folder.mkdir(parents=True, exist_ok=True)
         for _ in range(count):
             jobs.append((format, str(out), seed, city_grid, split, str(index)))
             index += 1
@@ -137,6 +141,7 @@ def generate(
 
 def _run(jobs: list[tuple[str, str, int, int, str, str]], workers: int,
          progress: Callable[[int], None] | None) -> list[str]:
+    """Run the jobs in this process or in ``workers`` processes, reporting progress."""
     results = []
     if workers <= 1:
         mapped = map(_write_one, jobs)

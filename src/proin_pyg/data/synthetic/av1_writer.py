@@ -24,6 +24,7 @@ def lane_ids(net: RoadNetwork) -> np.ndarray:
 
 
 def _way_xml(net: RoadNetwork, index: int, node0: int, ids: np.ndarray) -> str:
+    """One ``<way>``: the 5 unique tags, the ``nd`` refs, then predecessor and successor tags."""
     lane = net.lanes[index]
 
     def opt(v: int | None) -> str:

@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .atomic import atomic_write_bytes, atomic_write_text
-from .geometry import left_normal, offset_polyline, resample
+from .geometry import left_normal, resample
 from .roads import RoadNetwork, road_radius
 from .scene import Scene
 
@@ -39,50 +39,64 @@ SCHEMA = pa.schema([
 
 
 def _pt(xy: np.ndarray) -> dict[str, float]:
+    """A map Point rounded to 2 decimals like the real files (z = 0)."""
     return {"x": round(float(xy[0]), 2), "y": round(float(xy[1]), 2), "z": 0.0}
 
 
 def _line(points: np.ndarray) -> list[dict[str, float]]:
+    """A polyline as a list of Points."""
     return [_pt(p) for p in points]
+
+
+def _points_json(points: np.ndarray) -> str:
+    """JSON list of Point objects (2 decimals, z = 0), formatted like ``json.dumps``."""
+    return "[" + ", ".join(f'{{"x": {x!r}, "y": {y!r}, "z": 0.0}}'
+                           for x, y in np.round(points, 2).tolist()) + "]"
+
+
+def _boundaries(net: RoadNetwork) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right lane boundaries [L, P, 2] of all lanes (offset centerlines), cached."""
+    if "av2_bounds" not in net.memo:
+        lines = np.stack([lane.centerline for lane in net.lanes])
+        tangent = np.gradient(lines, axis=1)
+        tangent /= np.linalg.norm(tangent, axis=2, keepdims=True)
+        normal = np.stack([-tangent[..., 1], tangent[..., 0]], axis=2)
+        half = np.array([lane.width / 2 for lane in net.lanes])[:, None, None]
+        net.memo["av2_bounds"] = (lines + half * normal, lines - half * normal)
+    return net.memo["av2_bounds"]
 
 
 def _lane_parts(net: RoadNetwork, i: int, ids: np.ndarray) -> tuple[str, str, str]:
     """Serialised JSON of lane ``i`` split around its two neighbour fields (cached per network).
 
     The record's keys are sorted as in the real files; the neighbour ids depend on which lanes a
-    crop keeps, so they are filled in by :func:`_lane_json`.
+    crop keeps, so they are filled in by :func:`_lane_json`. Straight road lanes get 2- and 3-point
+    boundaries, connectors 10 and 8 points (real boundaries differ in point count too).
     """
     key = ("av2_lane", i, int(ids[0]))
     if key in net.memo:
         return net.memo[key]
     lane = net.lanes[i]
-    half = lane.width / 2
-    left, right = offset_polyline(lane.centerline, half), offset_polyline(lane.centerline, -half)
+    lefts, rights = _boundaries(net)
+    left, right = lefts[i], rights[i]
     if lane.is_intersection:
         right = resample(right, 8)
     else:
         left, right = left[[0, -1]], right[[0, len(right) // 2, -1]]
     centre = resample(lane.centerline, int(math.ceil(float(net.lengths[i]) / 2.0)) + 1)
-    head = {
-        "centerline": _line(centre),
-        "id": int(ids[i]),
-        "is_intersection": bool(lane.is_intersection),
-        "lane_type": "VEHICLE",
-        "left_lane_boundary": _line(left),
-        "left_lane_mark_type": "NONE" if lane.is_intersection else lane.left_mark,
-    }
-    middle = {
-        "predecessors": [int(ids[p]) for p in lane.predecessors],
-        "right_lane_boundary": _line(right),
-        "right_lane_mark_type": "NONE" if lane.is_intersection else lane.right_mark,
-    }
-    tail = {"successors": [int(ids[s]) for s in lane.successors]}
-    parts = tuple(json.dumps(d, sort_keys=True)[1:-1] for d in (head, middle, tail))
-    net.memo[key] = parts
-    return parts  # type: ignore[return-value]
+    marks = ("NONE", "NONE") if lane.is_intersection else (lane.left_mark, lane.right_mark)
+    head = (f'"centerline": {_points_json(centre)}, "id": {int(ids[i])}, '
+            f'"is_intersection": {"true" if lane.is_intersection else "false"}, "lane_type": "VEHICLE", '
+            f'"left_lane_boundary": {_points_json(left)}, "left_lane_mark_type": "{marks[0]}"')
+    middle = (f'"predecessors": {json.dumps([int(ids[p]) for p in lane.predecessors])}, '
+              f'"right_lane_boundary": {_points_json(right)}, "right_lane_mark_type": "{marks[1]}"')
+    tail = f'"successors": {json.dumps([int(ids[s]) for s in lane.successors])}'
+    net.memo[key] = (head, middle, tail)
+    return head, middle, tail
 
 
 def _lane_json(net: RoadNetwork, i: int, ids: np.ndarray, kept: set[int]) -> str:
+    """The JSON record of lane ``i``; neighbours outside the crop become null."""
     head, middle, tail = _lane_parts(net, i, ids)
 
     def nb(v: int | None) -> str:
@@ -94,6 +108,7 @@ def _lane_json(net: RoadNetwork, i: int, ids: np.ndarray, kept: set[int]) -> str
 
 
 def _road_polygon(net: RoadNetwork, road: int) -> np.ndarray:
+    """Drivable-area rectangle of a road (both directions), not closed."""
     a, e, n_lanes, _ = net.roads[road]
     pa_, pe = net.junctions[a].pos, net.junctions[e].pos
     d = (pe - pa_) / np.linalg.norm(pe - pa_)
@@ -104,6 +119,7 @@ def _road_polygon(net: RoadNetwork, road: int) -> np.ndarray:
 
 
 def _junction_polygon(net: RoadNetwork, node: int) -> np.ndarray:
+    """Drivable-area 12-gon around a junction centre, not closed."""
     angles = np.linspace(0, 2 * np.pi, 12, endpoint=False)
     radius = road_radius(2) + 0.5
     return net.junctions[node].pos + radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
@@ -135,7 +151,8 @@ def map_json(net: RoadNetwork, discs: list[tuple[np.ndarray, float]], ids: np.nd
     nodes = sorted({net.lanes[i].node for i in kept_list if net.lanes[i].is_intersection})
     polys = [_road_polygon(net, r) for r in roads] + [_junction_polygon(net, n) for n in nodes]
     area_base = int(rng.integers(1_000_000, 9_000_000))
-    areas = {str(area_base + k): {"area_boundary": _line(p), "id": area_base + k} for k, p in enumerate(polys)}
+    areas = {str(area_base + k): {"area_boundary": _line(p), "id": area_base + k}
+             for k, p in enumerate(polys)}
     walks = [w for n in nodes if net.junctions[n].controlled for w in _crossings(net, n)]
     walk_base = area_base + len(polys) + 1
     crossings = {
@@ -165,6 +182,7 @@ def _categories(scene: Scene, num_hist: int, rng: np.random.Generator) -> list[i
 
 
 def _track_ids(scene: Scene, rng: np.random.Generator) -> list[str]:
+    """Numeric-string track ids; the ego vehicle is ``AV``."""
     numbers = int(rng.integers(1000, 300000)) + np.cumsum(rng.integers(1, 30, size=len(scene.tracks)))
     ids = [str(int(n)) for n in numbers]
     ids[scene.av] = "AV"
@@ -210,7 +228,7 @@ def write_scenario(scene: Scene, net: RoadNetwork, folder: Path, scenario_id: st
     """Write ``scenario_<id>.parquet`` and ``log_map_archive_<id>.json`` into ``folder``."""
     table = scenario_table(scene, scenario_id, num_hist, num_steps, rng)
     buf = io.BytesIO()
-    pq.write_table(table, buf, compression="snappy")
+    pq.write_table(table, buf, compression="snappy", write_statistics=False)
     atomic_write_bytes(folder / f"scenario_{scenario_id}.parquet", buf.getvalue())
     atomic_write_text(folder / f"log_map_archive_{scenario_id}.json",
                       map_json(net, map_discs(scene, num_hist), lane_ids, rng))

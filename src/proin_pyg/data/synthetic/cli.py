@@ -25,7 +25,8 @@ def _parse_splits(text: str) -> dict[str, float]:
 
 def build_parser() -> argparse.ArgumentParser:
     """Argument parser of ``proin synth``."""
-    p = argparse.ArgumentParser(prog="proin synth", description="Generate synthetic Argoverse-format scenarios.")
+    p = argparse.ArgumentParser(prog="proin synth",
+                                description="Generate synthetic Argoverse-format scenarios.")
     p.add_argument("--format", required=True, choices=FORMATS, help="output format")
     p.add_argument("--out", required=True, help="dataset root folder")
     p.add_argument("--scenes", type=int, required=True, help="total number of scenes")

@@ -9,6 +9,7 @@ CLEARANCE = 2.8  # metres between connector centerlines below which two vehicles
 
 
 def _connectors(net: RoadNetwork, node: int) -> list[int]:
+    """Connector lanes of junction ``node`` (cached)."""
     key = ("connectors", node)
     if key not in net.memo:
         net.memo[key] = [l.index for l in net.lanes if l.is_intersection and l.node == node]

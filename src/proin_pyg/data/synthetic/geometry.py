@@ -45,11 +45,3 @@ def heading_change(points: np.ndarray) -> float:
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     """Wrap angles to [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-def offset_polyline(points: np.ndarray, offset: float) -> np.ndarray:
-    """Shift a polyline sideways by ``offset`` metres (positive = left of travel)."""
-    tangent = np.gradient(points, axis=0)
-    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-    return points + offset * normal

@@ -16,6 +16,7 @@ from .geometry import bezier, heading_change, left_normal
 
 POINTS_PER_LANE = 10
 LANE_WIDTH = 3.6
+BIKE_WIDTH = 1.8
 
 
 @dataclass
@@ -36,6 +37,8 @@ class SynLane:
         group: signal group of the approach arm (connectors and approaches), else -1.
         lane_rank: 0 for the innermost lane of a road direction, counting outwards.
         left_mark / right_mark: AV2 lane-mark types.
+        lane_type: ``VEHICLE`` or ``BIKE`` (AV2).
+        kerb_extra: extra distance from this lane to the kerb (a bike lane lies in between).
     """
 
     index: int
@@ -54,6 +57,8 @@ class SynLane:
     lane_rank: int = 0
     left_mark: str = "NONE"
     right_mark: str = "NONE"
+    lane_type: str = "VEHICLE"
+    kerb_extra: float = 0.0
 
 
 @dataclass
@@ -175,8 +180,24 @@ def road_radius(n_lanes: int) -> float:
     return n_lanes * LANE_WIDTH + 6.0
 
 
+def _bike_row(b: _Builder, p0: np.ndarray, p1: np.ndarray, n_lanes: int, n_pieces: int, road: int) -> list[int]:
+    """A bike lane right of the kerb-side lane: [piece] -> lane index (not a neighbour of it)."""
+    n = left_normal(p1 - p0)
+    off = -(n_lanes * LANE_WIDTH + BIKE_WIDTH / 2) * n
+    cuts = np.linspace(0.0, 1.0, n_pieces + 1)
+    row = []
+    for k in range(n_pieces):
+        line = np.linspace(p0 + cuts[k] * (p1 - p0), p0 + cuts[k + 1] * (p1 - p0), POINTS_PER_LANE) + off
+        row.append(b.add(line, width=BIKE_WIDTH, lane_type="BIKE", lane_rank=n_lanes, road=road,
+                         left_mark="SOLID_WHITE", right_mark="NONE"))
+        if k:
+            b.link(row[k - 1], row[k])
+    return row
+
+
 def _road_direction(
-    b: _Builder, p0: np.ndarray, p1: np.ndarray, n_lanes: int, n_pieces: int, marks: tuple[str, str], road: int
+    b: _Builder, p0: np.ndarray, p1: np.ndarray, n_lanes: int, n_pieces: int, marks: tuple[str, str],
+    road: int,
 ) -> list[list[int]]:
     """Lanes of one road direction from ``p0`` to ``p1``: [lane rank][piece] -> lane index."""
     d = (p1 - p0) / np.linalg.norm(p1 - p0)
@@ -205,12 +226,14 @@ def _road_direction(
 
 @dataclass
 class _Arm:
-    """A road end at a junction: incoming and outgoing lane ranks and the arm direction."""
+    """A road end at a junction: incoming and outgoing lanes (by rank), bike lanes, arm direction."""
 
     road: int
     angle: float
     incoming: list[int]
     outgoing: list[int]
+    bike_in: int | None = None
+    bike_out: int | None = None
 
 
 def _connector_pairs(n_in: int, n_out: int, kind: str, bend: bool) -> list[tuple[int, int]]:
@@ -261,9 +284,38 @@ def _build_junction(b: _Builder, node: int, junction: Junction, arms: list[_Arm]
                 b.link(idx, dst.index)
                 if kind == "NONE" and not bend:
                     straight[i] = idx
+        _bike_connectors(b, node, junction, arm, arms, group, bend)
         for i, idx in straight.items():
             b.lanes[idx].left = straight.get(i - 1)
             b.lanes[idx].right = straight.get(i + 1)
+
+
+def _connect(b: _Builder, src: int, dst: int, node: int, **kwargs: object) -> int:
+    """Add a junction connector lane from the end of ``src`` to the start of ``dst``."""
+    a, c = b.lanes[src].centerline, b.lanes[dst].centerline
+    d0, d3 = a[-1] - a[-2], c[1] - c[0]
+    line = bezier(a[-1], d0 / np.linalg.norm(d0), c[0], d3 / np.linalg.norm(d3), POINTS_PER_LANE)
+    turn = heading_change(line)
+    label = "NONE" if abs(turn) < np.radians(30) else ("LEFT" if turn > 0 else "RIGHT")
+    idx = b.add(line, is_intersection=True, turn_direction=label, node=node, **kwargs)  # type: ignore[arg-type]
+    b.link(src, idx)
+    b.link(idx, dst)
+    return idx
+
+
+def _bike_connectors(b: _Builder, node: int, junction: Junction, arm: _Arm, arms: list[_Arm], group: int,
+                     bend: bool) -> None:
+    """Bike lanes go straight or right, into the next bike lane or else the kerb-side lane."""
+    if arm.bike_in is None:
+        return
+    lane = b.lanes[arm.bike_in]
+    lane.node, lane.group, lane.has_traffic_control = node, group, junction.controlled
+    for out in arms:
+        if out is arm or (_movement(arm.angle + np.pi, out.angle) == "LEFT" and not bend):
+            continue
+        dst = out.bike_out if out.bike_out is not None else out.outgoing[-1]
+        _connect(b, arm.bike_in, dst, node, group=group, has_traffic_control=junction.controlled,
+                 width=BIKE_WIDTH, lane_type="BIKE")
 
 
 def build_grid_network(
@@ -276,6 +328,7 @@ def build_grid_network(
     drop_prob: float = 0.15,
     control_prob: float = 0.7,
     single_lane_prob: float = 0.25,
+    bike_lane_prob: float = 0.0,
 ) -> RoadNetwork:
     """Build a street grid of ``nx`` x ``ny`` junctions.
 
@@ -288,6 +341,7 @@ def build_grid_network(
         drop_prob: chance to drop a grid edge (makes three-way junctions).
         control_prob: chance that a junction with 3+ arms is signalised.
         single_lane_prob: chance that a road has one lane per direction instead of two.
+        bike_lane_prob: chance that a road has a bike lane on each side (AV2 ``BIKE`` lanes).
     """
     pos = _grid_positions(rng, nx, ny, spacing).reshape(-1, 2)
     c, s = np.cos(rotation), np.sin(rotation)
@@ -313,12 +367,23 @@ def build_grid_network(
         n_pieces = max(1, int(np.ceil(np.linalg.norm(end - start) / rng.uniform(18.0, 32.0))))
         centre = str(rng.choice(["DOUBLE_SOLID_YELLOW", "SOLID_YELLOW", "DASHED_YELLOW"]))
         edge = str(rng.choice(["SOLID_WHITE", "NONE"]))
+        bikes = bike_lane_prob > 0 and rng.random() < bike_lane_prob
+        if bikes:
+            edge = "SOLID_WHITE"
         fwd = _road_direction(builder, start, end, n_lanes, n_pieces, (centre, edge), road)
         bwd = _road_direction(builder, end, start, n_lanes, n_pieces, (centre, edge), road)
         angle = float(np.arctan2(d[1], d[0]))
-        arms[a].append(_Arm(road, angle, [row[-1] for row in bwd], [row[0] for row in fwd]))
-        arms[e].append(_Arm(road, angle + np.pi, [row[-1] for row in fwd], [row[0] for row in bwd]))
-        roads.append((a, e, n_lanes, n_pieces))
+        arm_a = _Arm(road, angle, [row[-1] for row in bwd], [row[0] for row in fwd])
+        arm_e = _Arm(road, angle + np.pi, [row[-1] for row in fwd], [row[0] for row in bwd])
+        if bikes:
+            bike_f = _bike_row(builder, start, end, n_lanes, n_pieces, road)
+            bike_b = _bike_row(builder, end, start, n_lanes, n_pieces, road)
+            arm_a.bike_in, arm_a.bike_out, arm_e.bike_in, arm_e.bike_out = bike_b[-1], bike_f[0], bike_f[-1], bike_b[0]
+            for lane in fwd[-1] + bwd[-1]:
+                builder.lanes[lane].kerb_extra = BIKE_WIDTH
+        arms[a].append(arm_a)
+        arms[e].append(arm_e)
+        roads.append((a, e, n_lanes + (BIKE_WIDTH / LANE_WIDTH if bikes else 0.0), n_pieces))
     for node, node_arms in enumerate(arms):
         if node_arms:
             _build_junction(builder, node, junctions[node], node_arms)

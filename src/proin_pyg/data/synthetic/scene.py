@@ -9,7 +9,7 @@ from scipy.signal import lfilter
 from .roads import RoadNetwork
 from .traffic import DriverParams, Route, TrafficSim, make_route, walk_lanes
 
-FOCAL_TURN_WEIGHTS = {"NONE": 0.35, "LEFT": 0.325, "RIGHT": 0.325}
+FOCAL_TURN_WEIGHTS = {"NONE": 0.25, "LEFT": 0.375, "RIGHT": 0.375}
 SIM_STRIDE = 3  # IDM runs at dt * SIM_STRIDE; arc lengths are interpolated to the 10 Hz grid
 
 
@@ -33,7 +33,7 @@ class SceneSpec:
     agents: tuple[int, int] = (10, 60)
     vulnerable: bool = False
     dt: float = 0.1
-    warmup: int = 20
+    warmup: int = 12
     spawn_radius: float = 90.0
     view_radius: float | None = None
 
@@ -85,13 +85,14 @@ def approach_lanes(net: RoadNetwork, margin: float) -> np.ndarray:
     return np.array(out, dtype=int)
 
 
-def _spawn_focal(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, approaches: np.ndarray) -> _Vehicle:
+def _spawn_focal(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec,
+                 approaches: np.ndarray) -> _Vehicle:
     """A vehicle on an approach lane that reaches the junction during the recorded window."""
     lane = int(rng.choice(approaches))
-    v0 = float(rng.uniform(9.0, 15.0))
+    v0 = float(rng.uniform(10.0, 17.0))
     v = v0 * float(rng.uniform(0.6, 1.0))
     horizon = spec.num_steps * spec.dt
-    needed = float(rng.uniform(0.05, 0.7)) * v * horizon + v * spec.warmup * spec.dt
+    needed = float(rng.uniform(0.0, 0.5)) * v * horizon + v * spec.warmup * spec.dt
     chain = [lane]
     while net.lengths[chain].sum() < needed + 1.0 and net.lanes[chain[0]].predecessors:
         preds = net.lanes[chain[0]].predecessors
@@ -102,22 +103,35 @@ def _spawn_focal(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, ap
     return _Vehicle("vehicle", route, s, v, v0, float(rng.uniform(4.2, 5.0)))
 
 
-def _free(xy: np.ndarray, taken: list[np.ndarray], min_dist: float) -> bool:
-    """Whether ``xy`` is at least ``min_dist`` m from every point in ``taken``."""
-    d2 = np.sum((np.asarray(taken) - xy) ** 2, axis=1)
-    return bool(d2.min() >= min_dist * min_dist)
+class _Occupancy:
+    """Spawn points taken so far (a growing array), for spacing checks."""
+
+    def __init__(self, first: np.ndarray, capacity: int = 256) -> None:
+        self.xy = np.empty((capacity, 2))
+        self.xy[0], self.n = first, 1
+
+    def add(self, xy: np.ndarray) -> None:
+        if self.n == len(self.xy):
+            self.xy = np.concatenate([self.xy, np.empty_like(self.xy)])
+        self.xy[self.n] = xy
+        self.n += 1
+
+    def free(self, xy: np.ndarray, min_dist: float) -> bool:
+        """Whether ``xy`` is at least ``min_dist`` m from every taken point."""
+        d = self.xy[: self.n] - xy
+        return bool((d[:, 0] ** 2 + d[:, 1] ** 2).min() >= min_dist * min_dist)
 
 
 def _spawn_mover(
     net: RoadNetwork, rng: np.random.Generator, lanes: np.ndarray, horizon: float, kind: str,
-    taken: list[np.ndarray],
+    taken: _Occupancy,
 ) -> _Vehicle | None:
     """A moving road user on a random lane of ``lanes``, or None if the spot is occupied."""
     lane = int(lanes[rng.integers(len(lanes))])
     u = float(rng.random())
     line = net.lanes[lane].centerline
     k = int(u * (len(line) - 1))
-    if not _free(line[k], taken, 8.0):
+    if not taken.free(line[k], 8.0):
         return None
     s = u * float(net.lengths[lane])
     if kind == "cyclist":
@@ -125,7 +139,7 @@ def _spawn_mover(
     elif kind == "bus":
         v0, length = float(rng.uniform(7.0, 11.0)), 12.0
     else:
-        v0, length = float(rng.uniform(11.0, 19.0)), float(rng.uniform(4.0, 5.2))
+        v0, length = float(rng.uniform(12.0, 23.0)), float(rng.uniform(4.0, 5.2))
     lc = float(rng.uniform(5.0, 40.0)) if (kind == "vehicle" and rng.random() < 0.2) else None
     chain, lc_index = walk_lanes(net, [lane], s + 1.2 * v0 * horizon + 40.0, rng, lane_change_after=lc)
     route = make_route(net, chain, lc_index, rng)
@@ -136,6 +150,7 @@ def _spawn_mover(
 
 
 def _vehicle_params(vehicles: list[_Vehicle], rng: np.random.Generator) -> DriverParams:
+    """Random IDM parameters (max acceleration, time headway, jam distance) per vehicle."""
     n = len(vehicles)
     return DriverParams(
         v0=np.array([veh.v0 for veh in vehicles]),
@@ -146,7 +161,8 @@ def _vehicle_params(vehicles: list[_Vehicle], rng: np.random.Generator) -> Drive
     )
 
 
-def _simulate(net: RoadNetwork, vehicles: list[_Vehicle], spec: SceneSpec, rng: np.random.Generator) -> np.ndarray:
+def _simulate(net: RoadNetwork, vehicles: list[_Vehicle], spec: SceneSpec,
+              rng: np.random.Generator) -> np.ndarray:
     """Run IDM; returns arc lengths [steps, N] of the recorded steps."""
     params = _vehicle_params(vehicles, rng)
     sim = TrafficSim(net, [veh.route for veh in vehicles], params)
@@ -154,6 +170,7 @@ def _simulate(net: RoadNetwork, vehicles: list[_Vehicle], spec: SceneSpec, rng: 
     v = np.array([veh.v for veh in vehicles])
     gap, _ = sim.leader_gaps(s, v)
     v = np.minimum(v, np.maximum(gap - params.s0, 0.0) / params.headway)
+    v[1:] = np.minimum(v[1:], np.sqrt(2 * 3.0 * sim.entry_distance(s)[1:]))  # able to yield at junctions
     t0 = float(rng.uniform(0.0, 120.0))
     total = spec.warmup + spec.num_steps
     coarse = (total + SIM_STRIDE - 1) // SIM_STRIDE + 1
@@ -164,9 +181,9 @@ def _simulate(net: RoadNetwork, vehicles: list[_Vehicle], spec: SceneSpec, rng: 
 
 
 def _add_noise(tracks: list[AgentTrack], rng: np.random.Generator) -> None:
-    """Tracker-like position noise: AR(1) (rho 0.7), std 3 cm (5 cm for pedestrians)."""
-    rho = 0.7
-    sigma = np.array([0.05 if tr.kind == "pedestrian" else 0.03 for tr in tracks])
+    """Tracker-like position noise: AR(1) (rho 0.8), std 2.5 cm (3.5 cm for pedestrians)."""
+    rho = 0.8
+    sigma = np.array([0.035 if tr.kind == "pedestrian" else 0.025 for tr in tracks])
     steps = len(tracks[0].positions)
     e = rng.normal(0.0, 1.0, size=(steps, len(tracks), 2)) * sigma[None, :, None]
     e[1:] *= np.sqrt(1 - rho * rho)
@@ -176,21 +193,28 @@ def _add_noise(tracks: list[AgentTrack], rng: np.random.Generator) -> None:
 
 
 def _route_track(veh: _Vehicle, s: np.ndarray, dt: float, rng: np.random.Generator) -> AgentTrack:
+    """Recorded track of a routed vehicle: positions, heading, velocity (noise added later)."""
     clean = veh.route.position(s)
     vel = np.gradient(clean, dt, axis=0)
     speed = np.hypot(vel[:, 0], vel[:, 1])
-    tangent = veh.route.tangent(s)
-    heading = np.where(speed > 0.5, np.arctan2(vel[:, 1], vel[:, 0]), np.arctan2(tangent[:, 1], tangent[:, 0]))
-    return AgentTrack(veh.kind, clean, heading + rng.normal(0, 0.01, len(s)), vel + rng.normal(0, 0.03, vel.shape),
-                      np.ones(len(s), bool))
+    heading = np.arctan2(vel[:, 1], vel[:, 0])
+    slow = speed <= 0.5
+    if slow.any():  # standing still: the lane direction, not the noise-free zero velocity
+        tangent = veh.route.tangent(s[slow])
+        heading[slow] = np.arctan2(tangent[:, 1], tangent[:, 0])
+    heading = heading + rng.normal(0, 0.01, len(s))
+    return AgentTrack(veh.kind, clean, heading, vel + rng.normal(0, 0.03, vel.shape), np.ones(len(s), bool))
 
 
-def _static_track(kind: str, xy: np.ndarray, heading: float, steps: int, rng: np.random.Generator) -> AgentTrack:
+def _static_track(kind: str, xy: np.ndarray, heading: float, steps: int,
+                  rng: np.random.Generator) -> AgentTrack:
+    """A parked vehicle or static object at ``xy``."""
     return AgentTrack(kind, np.tile(xy, (steps, 1)), np.full(steps, heading) + rng.normal(0, 0.01, steps),
                       rng.normal(0.0, 0.02, (steps, 2)), np.ones(steps, bool))
 
 
-def _kerb_point(net: RoadNetwork, lane: int, rng: np.random.Generator, offset: float) -> tuple[np.ndarray, float]:
+def _kerb_point(net: RoadNetwork, lane: int, rng: np.random.Generator,
+                offset: float) -> tuple[np.ndarray, float]:
     """A point ``offset`` m right of a lane centerline, and the lane heading there."""
     line = net.lanes[lane].centerline
     k = int(rng.integers(len(line) - 1))
@@ -202,6 +226,7 @@ def _kerb_point(net: RoadNetwork, lane: int, rng: np.random.Generator, offset: f
 
 
 def _pedestrian(net: RoadNetwork, lane: int, steps: int, dt: float, rng: np.random.Generator) -> AgentTrack:
+    """A pedestrian walking along (or standing on) the sidewalk beside ``lane``."""
     xy, heading = _kerb_point(net, lane, rng, float(rng.uniform(4.0, 5.5)))
     if rng.random() < 0.5:
         heading += np.pi
@@ -214,7 +239,9 @@ def _pedestrian(net: RoadNetwork, lane: int, steps: int, dt: float, rng: np.rand
 
 
 def _outer_road_lanes(net: RoadNetwork, lanes: np.ndarray) -> np.ndarray:
-    return np.array([l for l in lanes if net.lanes[l].right is None and not net.lanes[l].is_intersection], int)
+    """The kerb-side road lanes (no right neighbour, not in a junction) of ``lanes``."""
+    keep = [l for l in lanes if net.lanes[l].right is None and not net.lanes[l].is_intersection]
+    return np.array(keep, int)
 
 
 def _longest_run(mask: np.ndarray) -> tuple[int, int]:
@@ -251,16 +278,18 @@ def _limit_visibility(tracks: list[AgentTrack], av: int, keep: set[int], rng: np
         tr.valid[lo:hi] = True
 
 
-def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, approaches: np.ndarray) -> Scene | None:
+def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec,
+               approaches: np.ndarray) -> Scene | None:
+    """One attempt at a scene; None if the focal vehicle could not be placed or barely moves."""
     steps, horizon = spec.num_steps, spec.num_steps * spec.dt
     focal = _spawn_focal(net, rng, spec, approaches)
     centre = focal.route.position(np.array([focal.s]))[0]
     near = net.lanes_near(centre, spec.spawn_radius)
     road = np.array([l for l in near if not net.lanes[l].is_intersection], int)
     near_av = np.array([l for l in net.lanes_near(centre, 35.0) if not net.lanes[l].is_intersection], int)
-    vehicles, taken = [focal], [centre]
+    vehicles, taken = [focal], _Occupancy(centre)
     n_total = int(rng.integers(spec.agents[0], spec.agents[1] + 1))
-    n_parked = int(round(n_total * rng.uniform(0.3, 0.6)))
+    n_parked = int(round(n_total * rng.uniform(0.35, 0.65)))
     kinds = ["vehicle"] * (n_total - n_parked)
     if spec.vulnerable:
         kinds = ["bus" if rng.random() < 0.05 else k for k in kinds] + ["cyclist"] * int(rng.integers(0, 4))
@@ -271,9 +300,9 @@ def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, appr
             if veh is None:
                 continue
             xy = veh.route.position(np.array([veh.s]))[0]
-            if _free(xy, taken, 8.0):
+            if taken.free(xy, 8.0):
                 vehicles.append(veh)
-                taken.append(xy)
+                taken.add(xy)
                 break
         if attempt == 0 and len(vehicles) == 1:
             return None
@@ -293,8 +322,8 @@ def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, appr
                 tracks.append(_pedestrian(net, lane, steps, spec.dt, rng))
                 continue
             xy, heading = _kerb_point(net, lane, rng, offset + float(rng.uniform(-0.2, 0.2)))
-            if _free(xy, taken, 6.0):
-                taken.append(xy)
+            if taken.free(xy, 6.0):
+                taken.add(xy)
                 tracks.append(_static_track(kind, xy, heading, steps, rng))
     _add_noise(tracks, rng)
     view = None if spec.view_radius is None else (tracks[0].positions[spec.num_hist - 1], spec.view_radius)
@@ -302,7 +331,8 @@ def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, appr
     return Scene(tracks=tracks, focal=0, av=1)
 
 
-def simulate_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec, approaches: np.ndarray) -> Scene:
+def simulate_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec,
+                   approaches: np.ndarray) -> Scene:
     """Simulate one scenario on ``net``; retries until the focal vehicle moves at least 5 m."""
     for _ in range(20):
         scene = _try_scene(net, rng, spec, approaches)

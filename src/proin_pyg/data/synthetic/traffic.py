@@ -31,6 +31,7 @@ class Route:
             the lanes after the change are shifted back by ``lc_delta`` so the polyline is
             continuous; :meth:`position` adds the sideways blend again.
         lc_window: (s0, s1) arc-length window of the lane change, or None.
+        lc_index: index in ``lanes`` of the first lane after the lane change, or None.
         lc_delta: [2] offset from the old lane to the new one.
         lateral: constant offset to the right of the centerline (cyclists), metres.
     """
@@ -41,6 +42,7 @@ class Route:
     cum: np.ndarray
     lc_window: tuple[float, float] | None = None
     lc_delta: np.ndarray | None = None
+    lc_index: int | None = None
     lateral: float = 0.0
 
     @property
@@ -49,14 +51,22 @@ class Route:
 
     def position(self, s: np.ndarray) -> np.ndarray:
         """City-frame positions [len(s), 2] at arc lengths ``s``."""
-        xy = np.stack([np.interp(s, self.cum, self.points[:, 0]), np.interp(s, self.cum, self.points[:, 1])], 1)
+        px, py = self.points[:, 0], self.points[:, 1]
+        xy = np.stack([np.interp(s, self.cum, px), np.interp(s, self.cum, py)], 1)
         if self.lc_window is not None:
             s0, s1 = self.lc_window
             u = np.clip((s - s0) / (s1 - s0), 0.0, 1.0)
             xy += (u * u * (3 - 2 * u))[:, None] * self.lc_delta
         if self.lateral:
-            xy += self.lateral * self.normal_right(s)
+            xy += self.lateral * self.smooth_normal_right(s)
         return xy
+
+    def smooth_normal_right(self, s: np.ndarray) -> np.ndarray:
+        """Unit right normal [len(s), 2], interpolated between vertex normals (no jumps at vertices)."""
+        t = np.gradient(self.points, axis=0)
+        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
+        n = np.stack([np.interp(s, self.cum, t[:, 1]), np.interp(s, self.cum, -t[:, 0])], axis=1)
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
 
     def tangent(self, s: np.ndarray) -> np.ndarray:
         """Unit direction [len(s), 2] of the polyline segment at ``s``."""
@@ -64,12 +74,9 @@ class Route:
         d = self.points[idx + 1] - self.points[idx]
         return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
 
-    def normal_right(self, s: np.ndarray) -> np.ndarray:
-        t = self.tangent(s)
-        return np.stack([t[:, 1], -t[:, 0]], axis=1)
-
 
 def _pick_successor(net: RoadNetwork, lane: int, rng: np.random.Generator, weights: dict[str, float]) -> int:
+    """Choose the next lane at a branch, weighted by turn direction."""
     succ = net.lanes[lane].successors
     if len(succ) == 1:
         return succ[0]
@@ -146,7 +153,7 @@ def make_route(net: RoadNetwork, lanes: list[int], lc_index: int | None, rng: np
         lo = starts[lc_index - 1]
         hi = starts[lc_index + 1] if lc_index + 1 < len(lanes) else cum[-1]
         half = min(float(rng.uniform(12.0, 20.0)), s_j - lo, hi - s_j)
-        route.lc_window, route.lc_delta = (s_j - half, s_j + half), delta
+        route.lc_window, route.lc_delta, route.lc_index = (s_j - half, s_j + half), delta, lc_index
     return route
 
 
@@ -162,6 +169,7 @@ class DriverParams:
 
 
 def _padded(rows: list[np.ndarray], fill: float) -> np.ndarray:
+    """Stack ragged 1-D arrays into a [len(rows), max_len] array padded with ``fill``."""
     width = max(1, max(len(r) for r in rows))
     out = np.full((len(rows), width), fill)
     for i, r in enumerate(rows):
@@ -179,18 +187,25 @@ class TrafficSim:
         for r in routes:
             for lane in r.lanes:
                 compact.setdefault(lane, len(compact))
+        shadows = [self._shadow_lanes(r) for r in routes]
+        for sh in shadows:
+            for lane in sh[:2]:
+                compact.setdefault(lane, len(compact))
         self.member = np.full((n, len(compact)), np.nan)
         for i, r in enumerate(routes):
             for lane, start in zip(r.lanes[::-1], r.starts[::-1]):
                 self.member[i, compact[lane]] = start  # first occurrence wins
+        self._build_shadows(shadows, compact)
         self.starts = _padded([r.starts for r in routes], np.inf)
         self.lane_c = _padded([np.array([compact[l] for l in r.lanes]) for r in routes], 0).astype(int)
         self.ends = np.array([r.length for r in routes])
         self._rows = np.arange(n)
         self._sqrt_ab = 2 * np.sqrt(params.a_max * 2.0)  # IDM 2*sqrt(a*b), comfortable b = 2 m/s²
+        self._any_lc = bool(np.isfinite(self.sh_w0).any())
         self._build_constraints()
 
     def _build_constraints(self) -> None:
+        """Per-route stop lines (signalised connectors) and turn speed limits, padded arrays."""
         stops, nodes, groups, t0, t1, tv = [], [], [], [], [], []
         for r in self.routes:
             lanes = [self.net.lanes[l] for l in r.lanes]
@@ -205,7 +220,8 @@ class TrafficSim:
         self._build_junction_entries()
         self.stop_s, self.stop_node = _padded(stops, np.inf), _padded(nodes, 0).astype(int)
         self.stop_group = _padded(groups, 0).astype(int)
-        self.turn_s0, self.turn_s1, self.turn_v = _padded(t0, np.inf), _padded(t1, np.inf), _padded(tv, np.inf)
+        self.turn_s0, self.turn_s1 = _padded(t0, np.inf), _padded(t1, np.inf)
+        self.turn_v = _padded(tv, np.inf)
 
     def _build_junction_entries(self) -> None:
         """Per route: the connector lanes it drives through (compact ids, start and end arc length)."""
@@ -227,7 +243,7 @@ class TrafficSim:
 
         First come, first served: a vehicle waits at the entry of its next connector while a vehicle
         on a conflicting connector is inside the junction, or is closer to entering (in time), within
-        20 m of its entry. Vehicles that can no longer stop (6 m/s²) go.
+        35 m of its entry. Vehicles that can no longer stop (MAX_DECEL) go.
         """
         rows = self._rows
         front, rear = s + 0.5 * self.p.length, s - 0.5 * self.p.length
@@ -237,17 +253,65 @@ class TrafficSim:
         inside = (start <= front) & (conn >= 0)
         dist = np.maximum(start - front, 0.0)
         tte = np.where(inside, -1.0, dist / np.maximum(v, 1.0))
-        first = (tte[None, :] < tte[:, None]) | ((tte[None, :] == tte[:, None]) & (rows[None, :] < rows[:, None]))
-        rival = self.conflict[conn][:, conn] & (inside[None, :] | (first & (dist[None, :] < 20.0)))
-        wait = rival.any(axis=1) & ~inside & (conn >= 0) & (dist < 30.0) & (v * v <= 12.0 * np.maximum(dist, 1e-3))
+        earlier = tte[None, :] < tte[:, None]
+        first = earlier | ((tte[None, :] == tte[:, None]) & (rows[None, :] < rows[:, None]))
+        rival = self.conflict[conn][:, conn] & (inside[None, :] | (first & (dist[None, :] < 35.0)))
+        can_stop = v * v <= 2 * MAX_DECEL * np.maximum(dist, 1e-3)
+        wait = rival.any(axis=1) & ~inside & (conn >= 0) & (dist < 50.0) & can_stop
         return np.where(wait, dist, np.inf)
 
+    def entry_distance(self, s: np.ndarray) -> np.ndarray:
+        """Distance from each front bumper to the entry of the next connector lane (inf if none)."""
+        front = s + 0.5 * self.p.length
+        ahead = np.where(self.conn_s0 > front[:, None], self.conn_s0, np.inf).min(axis=1)
+        return ahead - front
+
     def _turn_speed(self, lane: int) -> float:
+        """Comfortable speed on a lane from its mean curvature radius (LATERAL_ACCEL)."""
         line = self.net.lanes[lane].centerline
         d = np.diff(line, axis=0)
         h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
         radius = self.net.lengths[lane] / max(abs(h[-1] - h[0]), 1e-3)
         return float(np.sqrt(LATERAL_ACCEL * radius))
+
+    def _shadow_lanes(self, r: Route) -> tuple[int, int, float, float, float, float]:
+        """For a lane change from A_k to B_k+1: (B_k, A_k+1, their start arc lengths, window).
+
+        While changing lanes a vehicle occupies both lanes: before the switch it also shows up on
+        B_k (beside A_k), after it on A_k+1 (beside B_k+1). Returns (-1, -1, ...) without one.
+        """
+        if r.lc_index is None or r.lc_window is None:
+            return (-1, -1, 0.0, 0.0, np.inf, -np.inf)
+        a_k, b_next = r.lanes[r.lc_index - 1], r.lanes[r.lc_index]
+        lane = self.net.lanes[a_k]
+        side = [nb for nb in (lane.left, lane.right)
+                if nb is not None and b_next in self.net.lanes[nb].successors]
+        if not side or len(lane.successors) != 1:
+            return (-1, -1, 0.0, 0.0, np.inf, -np.inf)
+        start_k, start_next = float(r.starts[r.lc_index - 1]), float(r.starts[r.lc_index])
+        return (side[0], lane.successors[0], start_k, start_next, *r.lc_window)
+
+    def _build_shadows(self, shadows: list[tuple], compact: dict[int, int]) -> None:
+        """Arrays for the second-lane presence of lane-changing vehicles (see ``_shadow_lanes``)."""
+        for i, (b_k, a_next, start_k, _, _, _) in enumerate(shadows):
+            if b_k >= 0 and np.isnan(self.member[i, compact[b_k]]):
+                self.member[i, compact[b_k]] = start_k  # see vehicles on the target lane beside us
+        self.sh_pre = np.array([compact[sh[0]] if sh[0] >= 0 else 0 for sh in shadows], dtype=int)
+        self.sh_post = np.array([compact[sh[1]] if sh[1] >= 0 else 0 for sh in shadows], dtype=int)
+        self.sh_s_pre = np.array([sh[2] for sh in shadows])
+        self.sh_s_post = np.array([sh[3] for sh in shadows])
+        self.sh_w0 = np.array([sh[4] for sh in shadows])
+        self.sh_w1 = np.array([sh[5] for sh in shadows])
+
+    def _shadow_along(self, s: np.ndarray) -> np.ndarray:
+        """[N, N] position of lane-changing vehicle j along route i via its second lane (NaN if none)."""
+        before = s < self.sh_s_post
+        lane = np.where(before, self.sh_pre, self.sh_post)
+        off = s - np.where(before, self.sh_s_pre, self.sh_s_post)
+        along = self.member[:, lane] + off[None, :]
+        active = (s >= self.sh_w0) & (s <= self.sh_w1)
+        along[:, ~active] = np.nan
+        return along
 
     def leader_gaps(self, s: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bumper gap to and speed of the nearest vehicle ahead on each route (inf if none)."""
@@ -258,6 +322,11 @@ class TrafficSim:
         ahead = along - s[:, None]
         ahead[rows, rows] = np.nan
         ahead[~(ahead > 0)] = np.inf
+        if self._any_lc:
+            extra = self._shadow_along(s) - s[:, None]
+            extra[rows, rows] = np.nan
+            extra[~(extra > 0)] = np.inf
+            ahead = np.minimum(ahead, extra)
         j = np.argmin(ahead, axis=1)
         dist = ahead[rows, j]
         gap = dist - 0.5 * (self.p.length + self.p.length[j])
@@ -284,7 +353,8 @@ class TrafficSim:
         can_stop = v * v <= 2 * 5.0 * np.maximum(gap, 1e-3)
         return np.where(np.isfinite(stop) & red & can_stop & (gap > 0), gap, np.inf)
 
-    def step(self, s: np.ndarray, v: np.ndarray, red_now: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, s: np.ndarray, v: np.ndarray, red_now: np.ndarray,
+             dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Advance all vehicles by ``dt`` seconds; returns the new arc lengths and speeds."""
         p = self.p
         lead_gap, lead_v = self.leader_gaps(s, v)
@@ -304,7 +374,8 @@ class TrafficSim:
         s_new = s + 0.5 * (v + v_new) * dt
         return np.minimum(s_new, self.ends), v_new
 
-    def run(self, s: np.ndarray, v: np.ndarray, t0: float, steps: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def run(self, s: np.ndarray, v: np.ndarray, t0: float, steps: int,
+            dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Simulate ``steps`` steps from time ``t0``; returns arc lengths and speeds [steps, N]."""
         s_hist, v_hist = np.empty((steps, len(s))), np.empty((steps, len(s)))
         times = t0 + dt * np.arange(steps)

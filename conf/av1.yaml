@@ -1,0 +1,71 @@
+# ProIn on Argoverse 1.1, the paper's setting (§IV-A):
+#   stage 1 (eq:L_1): 32 epochs at 1e-3 + 2 at 1e-4; stage 2 (eq:reg_s2): 46 at 1e-3 + 10 at 1e-4;
+#   Adam, batch 32, flip p=0.3 and history mask p=0.3 on train. One run: `lightning fit -c conf/av1.yaml`.
+# Data: data/argoverse1/{train,val,test_obs}/data/*.csv + data/argoverse1/map_files/ (see data/README.md).
+seed_everything: 2023
+trainer:
+  max_epochs: 90
+  accelerator: auto
+  devices: auto
+  default_root_dir: runs/av1
+  logger:
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args: {save_dir: runs/av1, name: logs}
+    - class_path: lightning.pytorch.loggers.TensorBoardLogger
+      init_args: {save_dir: runs/av1, name: logs}
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val_brier_minFDE_6
+        mode: min
+        save_last: true
+        filename: "epoch{epoch:02d}-bminfde{val_brier_minFDE_6:.3f}"
+        auto_insert_metric_name: false
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args: {logging_interval: epoch}
+    - class_path: proin_pyg.viz.PlotCallback
+      init_args: {every_n_epochs: 5, num_scenes: 2}
+    - class_path: proin_pyg.io.prediction_writer.SubmissionWriter
+      init_args: {format: av1, output: runs/av1/submission/proin_av1.h5}
+model:
+  class_path: proin_pyg.module.ProInModule
+  init_args:
+    model:
+      class_path: proin_pyg.nn.ProIn
+      init_args:
+        hist_steps: 20
+        future_steps: 30
+        num_modes: 6
+        hidden: 128
+        lane_attr_dim: 4          # turn_left, turn_right, is_intersection, has_traffic_control
+        num_agent_types: 0        # AV1: no type embedding
+        dilations: [1, 2, 4]      # LaneConv(1, 2, 4)
+        m2a_layers: 1
+        a2a_layers: 1
+        a2m_layers: 1
+        laneconv_layers: 3
+        num_heads: 1              # 8 for the self-ensemble of §IV-D
+    lr_schedule: [[0, 0.001], [32, 0.0001], [34, 0.001], [80, 0.0001]]
+    stage2_start_epoch: 34
+    supervise: all
+data:
+  class_path: proin_pyg.data.ScenarioDataModule
+  init_args:
+    dataset_class: Argoverse1Dataset
+    root: data/argoverse1
+    batch_size: 32
+    num_workers: 4
+    process_workers: 4
+    train_split: train
+    val_split: val
+    test_split: val               # test_obs has no futures: `lightning test` reports on val
+    predict_split: test_obs       # `lightning predict` writes the leaderboard h5
+    dilations: [1, 2, 4]
+    crop: 100.0
+    delta: 6.0
+    horizon: 25
+    a2a_radius: 100.0
+    a2l_radius: 7.0
+    num_modes: 6
+    flip_p: 0.3
+    mask_p: 0.3

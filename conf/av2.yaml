@@ -1,0 +1,70 @@
+# ProIn on Argoverse 2 (§IV-A): T = 50, F = 60, learnable agent-type embeddings, LaneConv(1, 2, 4, 8),
+# Map-Agent interaction layers doubled. Same two-stage schedule as AV1.
+# Data: data/argoverse2/{train,val,test}/<scenario_id>/ (see data/README.md).
+seed_everything: 2023
+trainer:
+  max_epochs: 90
+  accelerator: auto
+  devices: auto
+  default_root_dir: runs/av2
+  logger:
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args: {save_dir: runs/av2, name: logs}
+    - class_path: lightning.pytorch.loggers.TensorBoardLogger
+      init_args: {save_dir: runs/av2, name: logs}
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val_brier_minFDE_6
+        mode: min
+        save_last: true
+        filename: "epoch{epoch:02d}-bminfde{val_brier_minFDE_6:.3f}"
+        auto_insert_metric_name: false
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args: {logging_interval: epoch}
+    - class_path: proin_pyg.viz.PlotCallback
+      init_args: {every_n_epochs: 5, num_scenes: 2}
+    - class_path: proin_pyg.io.prediction_writer.SubmissionWriter
+      init_args: {format: av2, output: runs/av2/submission/proin_av2.parquet}
+model:
+  class_path: proin_pyg.module.ProInModule
+  init_args:
+    model:
+      class_path: proin_pyg.nn.ProIn
+      init_args:
+        hist_steps: 50
+        future_steps: 60
+        num_modes: 6
+        hidden: 128
+        lane_attr_dim: 34         # is_intersection, lane type (3), left and right mark types (15 + 15)
+        num_agent_types: 10       # the AV2 object types
+        dilations: [1, 2, 4, 8]   # LaneConv(1, 2, 4, 8)
+        m2a_layers: 2             # Map-Agent layers doubled
+        a2a_layers: 1
+        a2m_layers: 1
+        laneconv_layers: 3
+        num_heads: 1
+    lr_schedule: [[0, 0.001], [32, 0.0001], [34, 0.001], [80, 0.0001]]
+    stage2_start_epoch: 34
+    supervise: all
+data:
+  class_path: proin_pyg.data.ScenarioDataModule
+  init_args:
+    dataset_class: Argoverse2Dataset
+    root: data/argoverse2
+    batch_size: 32
+    num_workers: 4
+    process_workers: 4
+    train_split: train
+    val_split: val
+    test_split: val               # the test split has no futures: `lightning test` reports on val
+    predict_split: test           # `lightning predict` writes the challenge parquet
+    dilations: [1, 2, 4, 8]
+    crop: 100.0
+    delta: 6.0
+    horizon: 25
+    a2a_radius: 100.0
+    a2l_radius: 7.0
+    num_modes: 6
+    flip_p: 0.3
+    mask_p: 0.3

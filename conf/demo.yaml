@@ -1,0 +1,54 @@
+# The main job on the embedded default: generated AV1-format scenarios (written on first use under
+# data/synthetic/av1), a short two-stage schedule, then a test on the generated validation split.
+#   proin fit -c conf/demo.yaml
+# Writes runs/demo/: checkpoints/, logs/version_*/{metrics.csv, test_metrics.json, plots/*.png}.
+seed_everything: 0
+test_after_fit: true
+trainer:
+  max_epochs: 8
+  accelerator: cpu
+  devices: 1
+  default_root_dir: runs/demo
+  log_every_n_steps: 10
+  logger:
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args: {save_dir: runs/demo, name: logs}
+    - class_path: lightning.pytorch.loggers.TensorBoardLogger
+      init_args: {save_dir: runs/demo, name: logs}
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: runs/demo/checkpoints
+        monitor: val_brier_minFDE_6
+        mode: min
+        save_last: true
+        filename: "epoch{epoch:02d}-bminfde{val_brier_minFDE_6:.3f}"
+        auto_insert_metric_name: false
+    - class_path: proin_pyg.viz.PlotCallback
+      init_args: {every_n_epochs: 2, num_scenes: 2}
+model:
+  class_path: proin_pyg.module.ProInModule
+  init_args:
+    model:
+      class_path: proin_pyg.nn.ProIn
+      init_args:
+        hist_steps: 20
+        future_steps: 30
+        num_modes: 6
+        hidden: 64
+        lane_attr_dim: 4
+        dilations: [1, 2, 4]
+    # the paper's two stages, compressed: stage 1 on epochs 0-2, stage 2 on 3-7, lr 1e-4 for the last
+    lr_schedule: [[0, 0.001], [7, 0.0001]]
+    stage2_start_epoch: 3
+data:
+  class_path: proin_pyg.data.generated.GeneratedDataModule
+  init_args:
+    format: av1
+    root: data/synthetic/av1
+    num_scenes: 1250
+    seed: 0
+    batch_size: 32
+    num_workers: 1
+    test_split: val
+    predict_split: test_obs

@@ -1,0 +1,73 @@
+"""A data module over generated scenarios: the embedded default of the demo, tests and benchmarks.
+
+On first use it writes ``num_scenes`` generated scenarios in the official AV1 or AV2 layout under
+``root`` (:func:`proin_pyg.data.synthetic.generate`), then behaves exactly like
+:class:`ScenarioDataModule` over real data: same readers, same processing, same loaders.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from tqdm.auto import tqdm
+
+from .datamodule import ScenarioDataModule
+
+MARKER = "GENERATED.json"
+
+
+class GeneratedDataModule(ScenarioDataModule):
+    """:class:`ScenarioDataModule` whose root is generated when absent.
+
+    Args:
+        format: ``"av1"`` or ``"av2"`` files.
+        root: where the files go (default ``data/synthetic/<format>``).
+        num_scenes: scenes in all, split 80/10/10 into train/val/test.
+        seed: generator seed (same seed, same files).
+        generate_workers: processes used to generate.
+        **kwargs: everything :class:`ScenarioDataModule` takes (batch size, radii, augmentation...)
+            except ``dataset_class``, which follows ``format``. Generated test splits, like the
+            real ones, have no futures: set ``test_split: val`` to test on futures.
+    """
+
+    def __init__(self, format: Literal["av1", "av2"] = "av1", root: str | None = None,
+                 num_scenes: int = 1000, seed: int = 0, generate_workers: int = 1,
+                 **kwargs: Any) -> None:
+        root = root or f"data/synthetic/{format}"
+        # the format decides the dataset class (and with it the dilations default and the readers)
+        kwargs["dataset_class"] = "Argoverse1Dataset" if format == "av1" else "Argoverse2Dataset"
+        super().__init__(root=root, **kwargs)
+        self.format, self.num_scenes, self.seed = format, num_scenes, seed
+        self.generate_workers = generate_workers
+
+    def generated_args(self) -> dict[str, Any]:
+        return {"format": self.format, "num_scenes": self.num_scenes, "seed": self.seed}
+
+    def ensure_generated(self) -> Path:
+        """Generate the scenarios unless ``root`` already holds the same ones."""
+        from proin_pyg.data.synthetic import generate
+
+        root = Path(self.hparams.root)
+        marker = root / MARKER
+        if marker.is_file():
+            found = json.loads(marker.read_text())
+            if found != self.generated_args():
+                raise ValueError(f"{root} holds generated scenarios made with {found}, not "
+                                 f"{self.generated_args()}: delete the folder or choose another root")
+            return root
+        with tqdm(total=self.num_scenes, desc=f"generating {self.format} scenarios", unit="scene") as bar:
+            generate(self.format, root, self.num_scenes, seed=self.seed, workers=self.generate_workers,
+                     progress=lambda n: bar.update(n - bar.n))
+        tmp = marker.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.generated_args()))
+        tmp.replace(marker)
+        return root
+
+    def prepare_data(self) -> None:
+        self.ensure_generated()
+        super().prepare_data()
+
+    def setup(self, stage: str | None = None) -> None:
+        self.ensure_generated()
+        super().setup(stage)
