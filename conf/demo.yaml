@@ -25,7 +25,7 @@ trainer:
         filename: "epoch{epoch:02d}-bminfde{val_brier_minFDE_6:.3f}"
         auto_insert_metric_name: false
     - class_path: proin_pyg.viz.PlotCallback
-      init_args: {every_n_epochs: 2, num_scenes: 2}
+      init_args: {every_n_epochs: 1, num_scenes: 2}
 model:
   class_path: proin_pyg.module.ProInModule
   init_args:

@@ -175,7 +175,8 @@ def test_shared_edge_features_match_plain():
     k, n = 3, 5
     pair = torch.randperm(20 * n)[:40]  # distinct (lane, agent) pairs
     l2a = torch.stack([pair // n, pair % n])
-    l2m = torch.stack([l2a[0].repeat_interleave(k), (l2a[1] * k).repeat_interleave(k) + torch.arange(k).repeat(40)])
+    l2m = torch.stack([l2a[0].repeat_interleave(k),
+                       (l2a[1] * k).repeat_interleave(k) + torch.arange(k).repeat(40)])
     perm = torch.randperm(l2m.size(1))
     l2m, attr = l2m[:, perm], (torch.randn(40, 2).repeat_interleave(k, 0))[perm]
     x_src, x_dst = torch.randn(20, 16), torch.randn(n * k, 16)

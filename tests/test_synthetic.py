@@ -213,6 +213,19 @@ def test_av1_csvs(av1_dir: Path) -> None:
         check_motion(pos, valid, types, tree, {"AGENT", "AV", "OTHERS"})
 
 
+def min_pair_distance(pos: np.ndarray) -> float:
+    """Smallest distance between two tracks observed at the same step."""
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    d[np.arange(len(pos)), np.arange(len(pos))] = np.inf
+    return float(np.nanmin(np.where(np.isnan(d), np.inf, d)))
+
+
+def test_av1_no_collisions(av1_dir: Path) -> None:
+    for path in sorted(av1_dir.glob("*/data/*.csv")):
+        pos, _, _ = csv_tracks(read_csv(path))
+        assert min_pair_distance(pos) > 1.5, path.name
+
+
 def test_av1_focal_agents_often_turn(tmp_path: Path) -> None:
     generate("av1", tmp_path, 40, seed=11, splits={"train": 1.0}, city_grid=8)
     turns = 0
@@ -270,6 +283,7 @@ def test_av2_parquet_schema_and_tracks(av2_dir: Path) -> None:
 
 
 def test_av2_maps_and_motion(av2_dir: Path) -> None:
+    lane_types: set[str] = set()
     for d in _scenario_dirs(av2_dir, "train") + _scenario_dirs(av2_dir, "val"):
         doc = json.loads((d / f"log_map_archive_{d.name}.json").read_text())
         assert list(doc) == ["drivable_areas", "lane_segments", "pedestrian_crossings"]
@@ -281,7 +295,7 @@ def test_av2_maps_and_motion(av2_dir: Path) -> None:
                                     "left_lane_mark_type", "left_neighbor_id", "predecessors",
                                     "right_lane_boundary", "right_lane_mark_type", "right_neighbor_id",
                                     "successors"]
-            assert int(key) == lane["id"] and lane["lane_type"] == "VEHICLE"
+            assert int(key) == lane["id"] and lane["lane_type"] in ("VEHICLE", "BIKE")
             assert {lane["left_lane_mark_type"], lane["right_lane_mark_type"]} <= MARKS
             for nb in (lane["left_neighbor_id"], lane["right_neighbor_id"]):
                 assert nb is None or str(nb) in lanes
@@ -294,7 +308,11 @@ def test_av2_maps_and_motion(av2_dir: Path) -> None:
             assert len(walk["edge1"]) == len(walk["edge2"]) == 2
         df = pq.read_table(d / f"scenario_{d.name}.parquet").to_pandas()
         pos, valid, types = av2_tracks(df, 110)
-        check_motion(pos, valid, types, dense_tree(lines), {"vehicle", "bus"})
+        check_motion(pos, valid, types, dense_tree(lines), {"vehicle", "bus", "cyclist"})
+        vehicles = [i for i, k in enumerate(types) if k in ("vehicle", "bus", "cyclist")]
+        assert min_pair_distance(pos[vehicles]) > 1.5
+        lane_types |= {lane["lane_type"] for lane in lanes.values()}
+    assert lane_types == {"VEHICLE", "BIKE"}
 
 
 # ------------------------------------------------------------------------------------------------

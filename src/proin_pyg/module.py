@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from lightning.pytorch import LightningModule
+from lightning.pytorch import LightningModule, seed_everything
 from torch import Tensor
 from torch_geometric.data import HeteroData
 from torchmetrics import MetricCollection
@@ -53,6 +54,9 @@ class ProInModule(LightningModule):
         weight_decay: Adam weight decay (paper: none).
         miss_threshold: metres, for MR.
         metrics_dir: where ``test`` writes ``test_metrics.json`` (default: the logger's folder).
+        reseed_every_epoch: seed torch/numpy/random with ``seed_everything``'s seed + epoch at the
+            start of each training epoch, so shuffling and augmentation of an epoch do not depend
+            on what ran before it and a resumed run is identical to an uninterrupted one.
     """
 
     def __init__(
@@ -65,6 +69,7 @@ class ProInModule(LightningModule):
         weight_decay: float = 0.0,
         miss_threshold: float = 2.0,
         metrics_dir: str | None = None,
+        reseed_every_epoch: bool = True,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["model", "loss"])
@@ -76,6 +81,7 @@ class ProInModule(LightningModule):
         self.supervise = supervise
         self.weight_decay = weight_decay
         self.metrics_dir = metrics_dir
+        self.reseed_every_epoch = reseed_every_epoch
         self.val_metrics = forecasting_metric_collection(miss_threshold=miss_threshold).clone(prefix="val_")
         self.test_metrics = forecasting_metric_collection(miss_threshold=miss_threshold).clone(prefix="test_")
         self.test_branches = BranchStats(num_modes=int(getattr(model, "num_modes", 6)))
@@ -111,6 +117,12 @@ class ProInModule(LightningModule):
         return bool(bad)
 
     # ------------------------------------------------------------------ training
+    def on_train_epoch_start(self) -> None:
+        if self.reseed_every_epoch:
+            base = int(os.environ.get("PL_GLOBAL_SEED", "0"))
+            seed_everything(base + self.current_epoch, workers=True, verbose=False)
+            os.environ["PL_GLOBAL_SEED"] = str(base)  # keep the run's own seed for later epochs
+
     def training_step(self, batch: HeteroData, batch_idx: int) -> Tensor | None:
         if self._bad_batch(batch, "train"):
             return None

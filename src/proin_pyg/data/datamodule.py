@@ -19,7 +19,12 @@ import ctypes.util
 import importlib
 from typing import Any
 
+import os
+from collections.abc import Iterator
+
 import lightning as L
+import torch
+from torch.utils.data import Sampler
 from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import BaseTransform, Compose
 
@@ -41,6 +46,30 @@ def keep_freed_memory(worker_id: int | None = None) -> bool:
         return False
     m_trim_threshold, m_mmap_threshold = -1, -3
     return bool(mallopt(m_mmap_threshold, 256 << 20)) and bool(mallopt(m_trim_threshold, 512 << 20))
+
+
+class EpochRandomSampler(Sampler[int]):
+    """A shuffling sampler whose order depends only on the run's seed and the epoch.
+
+    Lightning calls ``set_epoch`` before every training epoch (a resumed run too), and the order is
+    drawn lazily when the first index is requested, from a generator of its own seeded with
+    ``PL_GLOBAL_SEED + epoch``. So no other consumer of the global RNG changes it, and an epoch
+    after a resume sees the same order as in an uninterrupted run.
+    """
+
+    def __init__(self, num_samples: int) -> None:
+        self.num_samples = num_samples
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+    def __iter__(self) -> Iterator[int]:
+        generator = torch.Generator().manual_seed(int(os.environ.get("PL_GLOBAL_SEED", "0")) + self.epoch)
+        yield from torch.randperm(self.num_samples, generator=generator).tolist()
 
 
 _DATASETS: dict[str, type[ScenarioDataset]] = {
@@ -167,7 +196,11 @@ class ScenarioDataModule(L.LightningDataModule):
 
     def _loader(self, stage: str, shuffle: bool) -> DataLoader:
         hp = self.hparams
-        return DataLoader(self.dataset(stage), batch_size=hp.batch_size, shuffle=shuffle,
+        dataset = self.dataset(stage)
+        # the loader's own generator keeps its base-seed draw off the global RNG (see EpochRandomSampler)
+        return DataLoader(dataset, batch_size=hp.batch_size,
+                          sampler=EpochRandomSampler(len(dataset)) if shuffle else None,
+                          generator=torch.Generator().manual_seed(0),
                           num_workers=hp.num_workers, pin_memory=hp.pin_memory,
                           persistent_workers=hp.persistent_workers and hp.num_workers > 0,
                           worker_init_fn=keep_freed_memory if hp.num_workers > 0 else None,

@@ -31,12 +31,13 @@ def stack_relations(edge_index_dict: Mapping[str, Tensor], relations: Sequence[s
     Args:
         edge_index_dict: relation name -> long [2, E_r]; missing relations contribute no edges.
         relations: the R relation names, in the order the layer's weights expect.
-        num_nodes: L (unused except for validation of empty graphs).
+        num_nodes: L (documents the index range; the index itself does not need it).
 
     Returns:
         long [2, ΣE_r]: row 0 the source lane, row 1 ``target * R + r``.
     """
     r_count = len(relations)
+    device = next((ei.device for ei in edge_index_dict.values()), torch.device("cpu"))
     parts = []
     for r, name in enumerate(relations):
         ei = edge_index_dict.get(name)
@@ -44,7 +45,7 @@ def stack_relations(edge_index_dict: Mapping[str, Tensor], relations: Sequence[s
             continue
         parts.append(torch.stack([ei[0], ei[1] * r_count + r]))
     if not parts:
-        return torch.empty(2, 0, dtype=torch.long)
+        return torch.empty(2, 0, dtype=torch.long, device=device)
     return torch.cat(parts, 1)
 
 

@@ -11,6 +11,13 @@ the same readers as real data:
 Each scene draws from its own ``numpy`` generator seeded with ``(seed, format, scene index)``, so
 scenes can be produced in any order or in parallel and the bytes depend only on the arguments.
 Test splits hold only the observed steps.
+
+Modules: ``roads`` (jittered street grid: 1-2 lanes per direction, 3/4-way junctions with left,
+straight and right connectors, signals; AV2 bike lanes), ``traffic`` (lane routes with a branch
+choice at every junction, lane changes, IDM car following, red lights, first-come-first-served
+junction yielding), ``scene`` (focal vehicle approaching a junction, AV, traffic, parked cars,
+pedestrians, cyclists, noise, sensor range), ``av1_writer`` / ``av2_writer`` (official formats),
+``cli`` (``proin synth``).
 """
 from __future__ import annotations
 
@@ -53,7 +60,8 @@ def _network(fmt: str, seed: int, grid: int) -> tuple[RoadNetwork, np.ndarray]:
     rng = np.random.default_rng([seed, _FORMAT_CODE[fmt], _CITY_STREAM])
     origin = (float(rng.uniform(300.0, 3000.0)), float(rng.uniform(300.0, 3000.0)))
     rotation = 0.0 if fmt == "av1" else float(rng.uniform(-np.pi, np.pi))
-    net = build_grid_network(rng, grid, grid, origin=origin, rotation=rotation)
+    bikes = 0.0 if fmt == "av1" else 0.4  # AV2 maps have BIKE lanes, AV1 maps none
+    net = build_grid_network(rng, grid, grid, origin=origin, rotation=rotation, bike_lane_prob=bikes)
     return net, approach_lanes(net, 150.0)
 
 

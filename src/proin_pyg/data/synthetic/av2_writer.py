@@ -16,7 +16,7 @@ from .roads import RoadNetwork, road_radius
 from .scene import Scene
 
 CITY = "synthetic"
-MAP_RADIUS = 90.0  # the local map holds the lanes within this distance of the focal agent at T
+MAP_RADIUS = 75.0  # the local map holds the lanes within this distance of the focal agent at T
 CORRIDOR = 30.0  # ... and those within this distance of the focal and AV trajectories
 SCHEMA = pa.schema([
     ("observed", pa.bool_()),
@@ -86,7 +86,8 @@ def _lane_parts(net: RoadNetwork, i: int, ids: np.ndarray) -> tuple[str, str, st
     centre = resample(lane.centerline, int(math.ceil(float(net.lengths[i]) / 2.0)) + 1)
     marks = ("NONE", "NONE") if lane.is_intersection else (lane.left_mark, lane.right_mark)
     head = (f'"centerline": {_points_json(centre)}, "id": {int(ids[i])}, '
-            f'"is_intersection": {"true" if lane.is_intersection else "false"}, "lane_type": "VEHICLE", '
+            f'"is_intersection": {"true" if lane.is_intersection else "false"}, '
+            f'"lane_type": "{lane.lane_type}", '
             f'"left_lane_boundary": {_points_json(left)}, "left_lane_mark_type": "{marks[0]}"')
     middle = (f'"predecessors": {json.dumps([int(ids[p]) for p in lane.predecessors])}, '
               f'"right_lane_boundary": {_points_json(right)}, "right_lane_mark_type": "{marks[1]}"')
@@ -113,7 +114,7 @@ def _road_polygon(net: RoadNetwork, road: int) -> np.ndarray:
     pa_, pe = net.junctions[a].pos, net.junctions[e].pos
     d = (pe - pa_) / np.linalg.norm(pe - pa_)
     n = left_normal(d) * (n_lanes * net.lanes[0].width + 0.5)
-    r = road_radius(n_lanes)
+    r = road_radius(int(n_lanes))
     p0, p1 = pa_ + r * d, pe - r * d
     return np.array([p0 - n, p1 - n, p1 + n, p0 + n])
 
@@ -134,7 +135,7 @@ def _crossings(net: RoadNetwork, node: int) -> list[tuple[np.ndarray, np.ndarray
         other = net.junctions[e if a == node else a].pos
         d = (other - j.pos) / np.linalg.norm(other - j.pos)
         n = left_normal(d) * (n_lanes * net.lanes[0].width + 1.0)
-        c = j.pos + (road_radius(n_lanes) - 4.0) * d
+        c = j.pos + (road_radius(int(n_lanes)) - 4.0) * d
         out.append((np.array([c - n, c + n]), np.array([c - n + 3.0 * d, c + n + 3.0 * d])))
     return out
 

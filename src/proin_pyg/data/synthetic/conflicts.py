@@ -5,7 +5,7 @@ import numpy as np
 
 from .roads import RoadNetwork
 
-CLEARANCE = 2.8  # metres between connector centerlines below which two vehicles would touch
+CLEARANCE = 2.5  # metres between connector centerlines below which two vehicles would touch
 
 
 def _connectors(net: RoadNetwork, node: int) -> list[int]:

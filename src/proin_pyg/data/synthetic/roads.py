@@ -74,11 +74,15 @@ class Junction:
 
 @dataclass
 class RoadNetwork:
-    """Lanes, junctions and flat point arrays for fast spatial queries."""
+    """Lanes, junctions and flat point arrays for fast spatial queries.
+
+    ``roads[r]`` is (junction a, junction e, half width in lane widths, pieces per lane): the half
+    width counts the vehicle lanes of one direction plus a bike lane (BIKE_WIDTH / LANE_WIDTH).
+    """
 
     lanes: list[SynLane]
     junctions: list[Junction]
-    roads: list[tuple[int, int, int, int]]
+    roads: list[tuple[int, int, float, int]]
     points: np.ndarray = field(init=False)
     point_lane: np.ndarray = field(init=False)
     lengths: np.ndarray = field(init=False)
@@ -180,7 +184,8 @@ def road_radius(n_lanes: int) -> float:
     return n_lanes * LANE_WIDTH + 6.0
 
 
-def _bike_row(b: _Builder, p0: np.ndarray, p1: np.ndarray, n_lanes: int, n_pieces: int, road: int) -> list[int]:
+def _bike_row(b: _Builder, p0: np.ndarray, p1: np.ndarray, n_lanes: int, n_pieces: int,
+              road: int) -> list[int]:
     """A bike lane right of the kerb-side lane: [piece] -> lane index (not a neighbour of it)."""
     n = left_normal(p1 - p0)
     off = -(n_lanes * LANE_WIDTH + BIKE_WIDTH / 2) * n
@@ -297,7 +302,7 @@ def _connect(b: _Builder, src: int, dst: int, node: int, **kwargs: object) -> in
     line = bezier(a[-1], d0 / np.linalg.norm(d0), c[0], d3 / np.linalg.norm(d3), POINTS_PER_LANE)
     turn = heading_change(line)
     label = "NONE" if abs(turn) < np.radians(30) else ("LEFT" if turn > 0 else "RIGHT")
-    idx = b.add(line, is_intersection=True, turn_direction=label, node=node, **kwargs)  # type: ignore[arg-type]
+    idx = b.add(line, is_intersection=True, turn_direction=label, node=node, **kwargs)
     b.link(src, idx)
     b.link(idx, dst)
     return idx
@@ -378,7 +383,8 @@ def build_grid_network(
         if bikes:
             bike_f = _bike_row(builder, start, end, n_lanes, n_pieces, road)
             bike_b = _bike_row(builder, end, start, n_lanes, n_pieces, road)
-            arm_a.bike_in, arm_a.bike_out, arm_e.bike_in, arm_e.bike_out = bike_b[-1], bike_f[0], bike_f[-1], bike_b[0]
+            arm_a.bike_in, arm_a.bike_out = bike_b[-1], bike_f[0]
+            arm_e.bike_in, arm_e.bike_out = bike_f[-1], bike_b[0]
             for lane in fwd[-1] + bwd[-1]:
                 builder.lanes[lane].kerb_extra = BIKE_WIDTH
         arms[a].append(arm_a)

@@ -10,7 +10,7 @@ from .roads import RoadNetwork
 from .traffic import DriverParams, Route, TrafficSim, make_route, walk_lanes
 
 FOCAL_TURN_WEIGHTS = {"NONE": 0.25, "LEFT": 0.375, "RIGHT": 0.375}
-SIM_STRIDE = 3  # IDM runs at dt * SIM_STRIDE; arc lengths are interpolated to the 10 Hz grid
+SIM_STRIDE = 4  # IDM runs at dt * SIM_STRIDE; arc lengths are interpolated to the 10 Hz grid
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,8 @@ def approach_lanes(net: RoadNetwork, margin: float) -> np.ndarray:
     lo, hi = net.points.min(axis=0) + margin, net.points.max(axis=0) - margin
     out = []
     for lane in net.lanes:
-        if lane.node < 0 or lane.is_intersection or len(net.junctions[lane.node].arms) < 3:
+        if lane.node < 0 or lane.is_intersection or lane.lane_type != "VEHICLE" or \
+                len(net.junctions[lane.node].arms) < 3:
             continue
         end = lane.centerline[-1]
         if np.all(end > lo) and np.all(end < hi):
@@ -143,8 +144,9 @@ def _spawn_mover(
     lc = float(rng.uniform(5.0, 40.0)) if (kind == "vehicle" and rng.random() < 0.2) else None
     chain, lc_index = walk_lanes(net, [lane], s + 1.2 * v0 * horizon + 40.0, rng, lane_change_after=lc)
     route = make_route(net, chain, lc_index, rng)
-    if kind == "cyclist":
-        route.lateral = float(rng.uniform(0.8, 1.2))
+    if kind == "cyclist":  # on a bike lane: near its centre; else near the kerb of the lane
+        bike = net.lanes[lane].lane_type == "BIKE"
+        route.lateral = float(rng.uniform(-0.2, 0.2) if bike else rng.uniform(0.8, 1.2))
     v = v0 * float(rng.uniform(0.3, 1.0)) if rng.random() < 0.85 else 0.0
     return _Vehicle(kind, route, s, v, v0, length)
 
@@ -221,26 +223,35 @@ def _kerb_point(net: RoadNetwork, lane: int, rng: np.random.Generator,
     u = float(rng.random())
     d = line[k + 1] - line[k]
     d = d / np.hypot(d[0], d[1])
+    offset += net.lanes[lane].kerb_extra
     xy = line[k] + u * (line[k + 1] - line[k]) + offset * np.array([d[1], -d[0]])
     return xy, float(np.arctan2(d[1], d[0]))
 
 
-def _pedestrian(net: RoadNetwork, lane: int, steps: int, dt: float, rng: np.random.Generator) -> AgentTrack:
-    """A pedestrian walking along (or standing on) the sidewalk beside ``lane``."""
-    xy, heading = _kerb_point(net, lane, rng, float(rng.uniform(4.0, 5.5)))
-    if rng.random() < 0.5:
-        heading += np.pi
-    speed = 0.0 if rng.random() < 0.25 else float(rng.uniform(0.8, 1.6))
-    direction = np.array([np.cos(heading), np.sin(heading)])
+def _pedestrians(net: RoadNetwork, lanes: np.ndarray, steps: int, dt: float,
+                 rng: np.random.Generator) -> list[AgentTrack]:
+    """Pedestrians walking along (a quarter standing on) the sidewalk beside each of ``lanes``."""
+    n = len(lanes)
+    lines = np.stack([net.lanes[l].centerline for l in lanes])  # [n, P, 2]
+    k = rng.integers(lines.shape[1] - 1, size=n)
+    a, c = lines[np.arange(n), k], lines[np.arange(n), k + 1]
+    d = (c - a) / np.linalg.norm(c - a, axis=1, keepdims=True)
+    offset = rng.uniform(4.0, 5.5, size=n) + np.array([net.lanes[l].kerb_extra for l in lanes])
+    xy = a + rng.random(n)[:, None] * (c - a) + offset[:, None] * np.stack([d[:, 1], -d[:, 0]], axis=1)
+    direction = np.where((rng.random(n) < 0.5)[:, None], -d, d)
+    speed = np.where(rng.random(n) < 0.25, 0.0, rng.uniform(0.8, 1.6, size=n))
     t = np.arange(steps) * dt
-    pos = xy + (speed * t)[:, None] * direction
-    vel = np.tile(speed * direction, (steps, 1)) + rng.normal(0, 0.05, (steps, 2))
-    return AgentTrack("pedestrian", pos, np.full(steps, heading), vel, np.ones(steps, bool))
+    pos = xy[:, None] + (speed[:, None] * t)[:, :, None] * direction[:, None]
+    vel = (speed[:, None] * direction)[:, None] + rng.normal(0, 0.05, (n, steps, 2))
+    heading = np.arctan2(direction[:, 1], direction[:, 0])
+    return [AgentTrack("pedestrian", pos[i], np.full(steps, heading[i]), vel[i], np.ones(steps, bool))
+            for i in range(n)]
 
 
 def _outer_road_lanes(net: RoadNetwork, lanes: np.ndarray) -> np.ndarray:
     """The kerb-side road lanes (no right neighbour, not in a junction) of ``lanes``."""
-    keep = [l for l in lanes if net.lanes[l].right is None and not net.lanes[l].is_intersection]
+    keep = [l for l in lanes if net.lanes[l].right is None and not net.lanes[l].is_intersection
+            and net.lanes[l].lane_type == "VEHICLE"]
     return np.array(keep, int)
 
 
@@ -256,26 +267,33 @@ def _limit_visibility(tracks: list[AgentTrack], av: int, keep: set[int], rng: np
                       view: tuple[np.ndarray, float] | None) -> None:
     """Sensor range around the AV (and the ``view`` disc), then random late starts / early ends.
 
-    Each track keeps one contiguous run of observed steps.
+    Each track keeps one contiguous run of observed steps; tracks in ``keep`` stay fully observed.
     """
-    steps = len(tracks[av].valid)
+    n, steps = len(tracks), len(tracks[av].valid)
+    pos = np.stack([tr.positions for tr in tracks])  # [N, S, 2]
+    near = np.sum((pos - pos[av]) ** 2, axis=2) <= rng.uniform(70.0, 130.0, size=n)[:, None] ** 2
+    if view is not None:
+        near &= np.sum((pos - view[0]) ** 2, axis=2) <= view[1] ** 2
+    cut = rng.random((n, 2)) < 0.2
+    amount = rng.integers(1, steps // 2, size=(n, 2))
     for i, tr in enumerate(tracks):
         if i in keep:
             continue
-        d = tr.positions - tracks[av].positions
-        near = (d[:, 0] ** 2 + d[:, 1] ** 2) <= rng.uniform(70.0, 130.0) ** 2
-        if view is not None:
-            d = tr.positions - view[0]
-            near &= (d[:, 0] ** 2 + d[:, 1] ** 2) <= view[1] ** 2
         tr.valid[:] = False
-        if not near.any():
+        if not near[i].any():
             continue
-        lo, hi = _longest_run(near)
-        if rng.random() < 0.2:
-            lo = min(hi - 1, lo + int(rng.integers(1, steps // 2)))
-        if rng.random() < 0.2:
-            hi = max(lo + 1, hi - int(rng.integers(1, steps // 2)))
+        lo, hi = _longest_run(near[i])
+        if cut[i, 0]:
+            lo = min(hi - 1, lo + int(amount[i, 0]))
+        if cut[i, 1]:
+            hi = max(lo + 1, hi - int(amount[i, 1]))
         tr.valid[lo:hi] = True
+
+
+def _road_lanes(net: RoadNetwork, lanes: np.ndarray, lane_type: str) -> np.ndarray:
+    """The lanes of ``lanes`` outside junctions with the given lane type."""
+    keep = [l for l in lanes if not net.lanes[l].is_intersection and net.lanes[l].lane_type == lane_type]
+    return np.array(keep, dtype=int)
 
 
 def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec,
@@ -285,8 +303,10 @@ def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec,
     focal = _spawn_focal(net, rng, spec, approaches)
     centre = focal.route.position(np.array([focal.s]))[0]
     near = net.lanes_near(centre, spec.spawn_radius)
-    road = np.array([l for l in near if not net.lanes[l].is_intersection], int)
-    near_av = np.array([l for l in net.lanes_near(centre, 35.0) if not net.lanes[l].is_intersection], int)
+    road = _road_lanes(net, near, "VEHICLE")
+    bike = _road_lanes(net, near, "BIKE")
+    near_av = np.array([l for l in net.lanes_near(centre, 35.0)
+                        if not net.lanes[l].is_intersection and net.lanes[l].lane_type == "VEHICLE"], int)
     vehicles, taken = [focal], _Occupancy(centre)
     n_total = int(rng.integers(spec.agents[0], spec.agents[1] + 1))
     n_parked = int(round(n_total * rng.uniform(0.35, 0.65)))
@@ -295,6 +315,8 @@ def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec,
         kinds = ["bus" if rng.random() < 0.05 else k for k in kinds] + ["cyclist"] * int(rng.integers(0, 4))
     for attempt, kind in enumerate(["vehicle"] + kinds):
         pool = near_av if (attempt == 0 and len(near_av)) else road
+        if kind == "cyclist" and len(bike):
+            pool = bike
         for _ in range(6):
             veh = _spawn_mover(net, rng, pool, horizon, kind, taken)
             if veh is None:
@@ -314,13 +336,13 @@ def _try_scene(net: RoadNetwork, rng: np.random.Generator, spec: SceneSpec,
     outer = _outer_road_lanes(net, road)
     extras = [("vehicle", n_parked, 2.8)]
     if spec.vulnerable:
-        extras += [("static", int(rng.integers(0, 12)), 5.0), ("pedestrian", int(rng.integers(0, 30)), 0.0)]
+        extras += [("static", int(rng.integers(2, 16)), 5.0), ("pedestrian", int(rng.integers(5, 45)), 0.0)]
     for kind, count, offset in extras:
+        if kind == "pedestrian" and len(outer):
+            tracks += _pedestrians(net, outer[rng.integers(len(outer), size=count)], steps, spec.dt, rng)
+            continue
         for _ in range(count if len(outer) else 0):
             lane = int(rng.choice(outer))
-            if kind == "pedestrian":
-                tracks.append(_pedestrian(net, lane, steps, spec.dt, rng))
-                continue
             xy, heading = _kerb_point(net, lane, rng, offset + float(rng.uniform(-0.2, 0.2)))
             if taken.free(xy, 6.0):
                 taken.add(xy)

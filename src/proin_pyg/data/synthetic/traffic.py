@@ -15,8 +15,8 @@ from .conflicts import conflict_matrix
 from .roads import RoadNetwork
 
 TURN_WEIGHTS = {"NONE": 0.5, "LEFT": 0.25, "RIGHT": 0.25}
-LATERAL_ACCEL = 2.5  # m/s², comfortable cornering, sets the turn speed limit
-COMFORT_DECEL = 1.8  # m/s², used to approach speed limits ahead
+LATERAL_ACCEL = 3.0  # m/s², comfortable cornering, sets the turn speed limit
+COMFORT_DECEL = 2.5  # m/s², used to approach speed limits ahead
 MAX_DECEL = 7.0
 
 
