@@ -131,9 +131,16 @@ class InteractionConv(MessagePassing):
             edge_part = self._edge_part(attr)
         pre = edges.gather_dst(dst_part).add_(edges.gather_src(src_part)).add_(edge_part)
         logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)))
-        # the per-target max only stabilises exp (softmax is shift invariant): no gradient needed
-        e = logit.sub_(edges.segment_max(logit).index_select(0, edges.dst)).exp_()
-        den = edges.scatter_sum(e)  # [Nd, h]; >= 1 where a target has edges, 0 otherwise
+        # Any per-(target, channel) shift leaves the softmax (and its gradient) unchanged. Shift by
+        # the per-channel max over all edges (one cheap pass); only if some target's logits lie so
+        # far below it that its sum of exps drops under 1e-20, redo with the exact per-target max.
+        with torch.no_grad():
+            shift = logit.amax(0, keepdim=True) if logit.size(0) else logit.new_zeros(1, logit.size(1))
+        e = torch.exp(logit - shift)
+        den = edges.scatter_sum(e)  # [Nd, h]; 0 only for targets without edges
+        if bool((den[edges.ptr[1:] > edges.ptr[:-1]] < 1e-20).any()):
+            e = torch.exp(logit - edges.segment_max(logit).index_select(0, edges.dst))
+            den = edges.scatter_sum(e)
         out = edges.scatter_sum(e * value) / den.clamp_min(1e-30)
         alpha = None
         if return_attention:
