@@ -36,3 +36,13 @@ def av1_root(shared_data: Path) -> Path:
 @pytest.fixture(scope="session")
 def av2_root(shared_data: Path) -> Path:
     return shared_data / "argoverse2"
+
+
+@pytest.fixture(scope="session")
+def generated_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """40 generated AV1-format scenes (32 train, 4 val, 4 test_obs) with their city map."""
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    root = tmp_path_factory.mktemp("gen") / "av1"
+    GeneratedDataModule(format="av1", root=str(root), num_scenes=40, seed=3).ensure_generated()
+    return root

@@ -20,13 +20,6 @@ REPO = Path(__file__).resolve().parents[1]
 SMALL = dict(hist_steps=20, future_steps=30, num_modes=6, hidden=16, lane_attr_dim=4, dilations=[1, 2, 4])
 
 
-@pytest.fixture(scope="module")
-def generated_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("gen") / "av1"
-    GeneratedDataModule(format="av1", root=str(root), num_scenes=40, seed=3).ensure_generated()
-    return root
-
-
 def datamodule(root: Path, **kw) -> GeneratedDataModule:
     args = dict(format="av1", root=str(root), num_scenes=40, seed=3, batch_size=4, num_workers=0,
                 test_split="val", predict_split="test_obs", flip_p=0.0, mask_p=0.0)

@@ -2,7 +2,8 @@
 
 ``proin fit|validate|test|predict -c conf/<name>.yaml`` run Lightning; the model and the data are
 chosen in the YAML by ``class_path``. ``proin synth ...`` generates scenarios in the official
-formats, ``proin plot ...`` draws predictions of a checkpoint.
+formats, ``proin plot ...`` draws predictions and attention maps of a checkpoint, ``proin forecast ...``
+predicts raw scenario files (AV1 CSV + maps, AV2 folder) with a checkpoint.
 """
 from __future__ import annotations
 
@@ -44,7 +45,13 @@ def _plot(argv: Sequence[str]) -> int:
     return int(main_plot(list(argv)) or 0)
 
 
-TOOLS: dict[str, Callable[[Sequence[str]], int]] = {"synth": _synth, "plot": _plot}
+def _forecast(argv: Sequence[str]) -> int:
+    from proin_pyg.forecast import main_forecast
+
+    return int(main_forecast(list(argv)) or 0)
+
+
+TOOLS: dict[str, Callable[[Sequence[str]], int]] = {"synth": _synth, "plot": _plot, "forecast": _forecast}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -7,6 +7,8 @@ run continues in the same stage at the same learning rate.
 """
 from __future__ import annotations
 
+import importlib
+import inspect
 import json
 import logging
 import os
@@ -86,6 +88,31 @@ class ProInModule(LightningModule):
         self.test_metrics = forecasting_metric_collection(miss_threshold=miss_threshold).clone(prefix="test_")
         self.test_branches = BranchStats(num_modes=int(getattr(model, "num_modes", 6)))
         self.skipped_batches = 0
+
+    # ------------------------------------------------------------------ checkpoints
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Record the network's class and constructor arguments so :meth:`load` needs no config."""
+        cls = type(self.model)
+        checkpoint["proin_network"] = {"class_path": f"{cls.__module__}.{cls.__qualname__}",
+                                       "init_args": dict(getattr(self.model, "init_args", {}))}
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], map_location: Any = "cpu") -> "ProInModule":
+        """A module from a checkpoint alone (network rebuilt from the checkpoint), in eval mode."""
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+        spec = ckpt.get("proin_network")
+        if spec is None:
+            raise ValueError(f"{path}: not a proin_pyg checkpoint (no 'proin_network' entry)")
+        module_path, _, name = spec["class_path"].rpartition(".")
+        if not module_path.startswith("proin_pyg."):
+            raise ValueError(f"{path}: refusing to build network class {spec['class_path']!r}")
+        network_cls = getattr(importlib.import_module(module_path), name)
+        network = network_cls(**spec["init_args"])
+        hparams = {k: v for k, v in ckpt.get("hyper_parameters", {}).items()
+                   if k in inspect.signature(cls.__init__).parameters and k not in ("model", "loss")}
+        module = cls(network, **hparams)
+        module.load_state_dict(ckpt["state_dict"])
+        return module.eval()
 
     # ------------------------------------------------------------------ helpers
     @property

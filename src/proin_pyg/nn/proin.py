@@ -1,7 +1,7 @@
 """The ProIn network: encoders, progressive interaction (M2A_e, A2A, M2A_s, M2A_m), decoders."""
 from __future__ import annotations
 
-from typing import NamedTuple, Optional, Sequence
+from typing import Any, NamedTuple, Optional, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -85,6 +85,13 @@ class ProIn(nn.Module):
                  use_a2a: bool = True, use_m2a_s: bool = True, use_m2a_m: bool = True,
                  num_heads: int = 1, return_attention: bool = False, type_dim: int = 16) -> None:
         super().__init__()
+        #: the constructor arguments, stored in checkpoints so a network can be rebuilt from one
+        self.init_args: dict[str, Any] = dict(
+            hist_steps=hist_steps, future_steps=future_steps, num_modes=num_modes, hidden=hidden,
+            lane_attr_dim=lane_attr_dim, num_agent_types=num_agent_types, dilations=list(dilations),
+            m2a_layers=m2a_layers, a2a_layers=a2a_layers, a2m_layers=a2m_layers,
+            laneconv_layers=laneconv_layers, use_m2a_e=use_m2a_e, use_a2a=use_a2a, use_m2a_s=use_m2a_s,
+            use_m2a_m=use_m2a_m, num_heads=num_heads, return_attention=return_attention, type_dim=type_dim)
         self.num_modes, self.future_steps, self.num_heads = num_modes, future_steps, num_heads
         self.num_agent_types = num_agent_types
         self.return_attention = return_attention

@@ -1,0 +1,83 @@
+"""Forecasts for raw scenario files with a checkpoint, without building a processed dataset.
+
+    proin forecast --ckpt model.ckpt --scenario data/argoverse1/val/data/2645.csv \
+        --map-dir data/argoverse1/map_files --out 2645.json --plot 2645.png
+    proin forecast --ckpt model.ckpt --scenario data/argoverse2/test/<scenario_id>/ --out out.json
+
+An AV1 scenario is a CSV (its city map is read from ``--map-dir``); an AV2 scenario is a folder with
+its parquet and map JSON. The JSON holds the focal agent's K trajectories in the city frame with
+their probabilities (:mod:`proin_pyg.io.json_writer`).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch_geometric.data import Batch
+
+from proin_pyg.data import InteractionGraph, build_av1_scene, build_av2_scene
+from proin_pyg.data.scene import ScenarioGraph
+from proin_pyg.io.json_writer import write_scenario_json
+from proin_pyg.module import ProInModule
+
+
+def load_scenario(path: str | os.PathLike[str], map_dir: str | os.PathLike[str] | None,
+                  network_args: dict[str, Any]) -> ScenarioGraph:
+    """Build the scene graph of one raw scenario with the network's history, future and dilations."""
+    path = Path(path)
+    kwargs = dict(num_hist=network_args.get("hist_steps", 20), num_future=network_args.get("future_steps", 30),
+                  dilations=network_args.get("dilations", [1, 2, 4]))
+    if path.is_dir():
+        return build_av2_scene(path, **kwargs)
+    if path.suffix.lower() == ".csv":
+        if map_dir is None:
+            raise ValueError(f"{path}: an AV1 scenario needs --map-dir (the folder with the city maps)")
+        return build_av1_scene(path, map_dir, **kwargs)
+    raise ValueError(f"{path}: expected an AV1 .csv file or an AV2 scenario folder")
+
+
+def forecast_scenario(module: ProInModule, scene: ScenarioGraph, transform: InteractionGraph
+                      ) -> tuple[dict[str, Any], Batch]:
+    """The focal forecast of one scene: ``{'scenario_id', 'city', 'track_id', 'traj' [K, F, 2] world,
+    'prob' [K]}`` and the batch it was computed on."""
+    batch = Batch.from_data_list([transform(scene)])
+    with torch.no_grad():
+        out = module.predict_step(batch, 0)
+    return {key: value[0] for key, value in out.items()}, batch
+
+
+def main_forecast(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="proin forecast", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ckpt", required=True, help="checkpoint written by proin/lightning fit")
+    parser.add_argument("--scenario", required=True, nargs="+", help="AV1 CSV files or AV2 scenario folders")
+    parser.add_argument("--map-dir", default=None, help="AV1 map_files folder")
+    parser.add_argument("--out", default=None, help="JSON file (one scenario) or folder (several)")
+    parser.add_argument("--plot", default=None, help="PNG file (one scenario) or folder (several)")
+    parser.add_argument("--delta", type=float, default=6.0, help="dynamic-range margin δ in metres")
+    args = parser.parse_args(argv)
+    module = ProInModule.load(args.ckpt)
+    net_args = getattr(module.model, "init_args", {})
+    transform = InteractionGraph(delta=args.delta, num_modes=int(getattr(module.model, "num_modes", 6)))
+    several = len(args.scenario) > 1
+    for path in args.scenario:
+        scene = load_scenario(path, args.map_dir, net_args)
+        result, batch = forecast_scenario(module, scene, transform)
+        traj, prob = result["traj"].numpy(), result["prob"].numpy()
+        print(f"{result['scenario_id']}: focal {result['track_id']}, probabilities "
+              + " ".join(f"{p:.2f}" for p in prob))
+        if args.out:
+            out = Path(args.out) / f"{result['scenario_id']}.json" if several else Path(args.out)
+            write_scenario_json(out, result["scenario_id"], result["city"], {result["track_id"]: (traj, prob)})
+        if args.plot:
+            from proin_pyg.viz import plot_scene
+
+            png = Path(args.plot) / f"{result['scenario_id']}.png" if several else Path(args.plot)
+            png.parent.mkdir(parents=True, exist_ok=True)
+            scene_traj, scene_prob = module.predict_modes(batch)
+            focal = batch["agent"].is_focal
+            plot_scene(batch.get_example(0), scene_traj[focal][0].detach(), scene_prob[focal][0].detach(), path=png)
+    return 0

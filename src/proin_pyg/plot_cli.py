@@ -1,0 +1,53 @@
+"""``proin plot``: draw a checkpoint's forecasts and M2A attention maps (Fig. 4) for dataset scenes.
+
+    proin plot --ckpt model.ckpt --dataset av1 --root data/argoverse1 --split val --num 4 --out plots/
+
+Writes ``<scenario_id>.png`` (lanes, histories, ground truth, the K forecasts shaded by probability)
+and ``<scenario_id>_attention.png`` (the focal agent's attention over lane nodes in M2A_e, M2A_s and,
+for its most probable mode, M2A_m).
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+from torch_geometric.loader import DataLoader
+
+from proin_pyg.data import InteractionGraph, resolve_dataset_class
+from proin_pyg.module import ProInModule
+from proin_pyg.viz import plot_attention_stages, plot_scene, scene_outputs
+
+
+def main_plot(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="proin plot", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ckpt", required=True)
+    parser.add_argument("--dataset", default="av1", help="av1, av2 or a dotted dataset class")
+    parser.add_argument("--root", required=True, help="dataset root (official layout)")
+    parser.add_argument("--map-dir", default=None, help="AV1 maps (default: ROOT/map_files)")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--num", type=int, default=4, help="number of scenes")
+    parser.add_argument("--out", default="plots")
+    args = parser.parse_args(argv)
+    module = ProInModule.load(args.ckpt)
+    net_args = getattr(module.model, "init_args", {})
+    cls = resolve_dataset_class(args.dataset)
+    kwargs = dict(root=args.root, split=args.split, subset=args.num, dilations=net_args.get("dilations"),
+                  transform=InteractionGraph(num_modes=int(getattr(module.model, "num_modes", 6))))
+    if args.map_dir:
+        kwargs["map_dir"] = args.map_dir
+    dataset = cls(**kwargs)
+    batch = next(iter(DataLoader(dataset, batch_size=args.num)))
+    with torch.no_grad():
+        out = module.model(batch, return_attention=True)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for item in scene_outputs(batch, out, args.num):
+        sid = item["data"].scenario_id
+        plot_scene(item["data"], item["traj"], item["prob"], path=out_dir / f"{sid}.png")
+        if item["attention"]:
+            plot_attention_stages(item["data"], item["attention"], path=out_dir / f"{sid}_attention.png",
+                                  traj=item["traj"], prob=item["prob"])
+        print(f"wrote {out_dir / sid}.png")
+    return 0
