@@ -9,7 +9,6 @@ AV1 sample CSVs under DIR/argoverse1 (default ../shared/data) built by proin_pyg
 from __future__ import annotations
 
 import argparse
-import ctypes
 import statistics
 import sys
 import time
@@ -22,6 +21,7 @@ from torch_geometric.loader import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from graphs import random_scene  # noqa: E402
 
+from proin_pyg.memory import keep_freed_memory  # noqa: E402
 from proin_pyg.nn import ProIn  # noqa: E402
 
 PRESETS: dict[str, tuple[dict, dict]] = {
@@ -38,19 +38,6 @@ PRESETS: dict[str, tuple[dict, dict]] = {
                       dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4,
                            dilations=(1, 2, 4))),
 }
-
-
-def keep_freed_memory(threshold: int = 1 << 30) -> bool:
-    """Let glibc reuse freed blocks up to ``threshold`` bytes instead of unmapping them.
-
-    Per-edge activations of a batch are 100+ MB each; served by mmap, each is page-faulted in
-    again on every use, which costs about as much as the op itself.
-    """
-    try:
-        mallopt = ctypes.CDLL("libc.so.6").mallopt
-    except (OSError, AttributeError):
-        return False
-    return bool(mallopt(-3, threshold)) and bool(mallopt(-1, 2 * threshold))  # MMAP, TRIM
 
 
 def real_av1_scenes(root: Path, count: int) -> list[HeteroData]:

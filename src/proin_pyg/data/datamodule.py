@@ -14,13 +14,10 @@ Example YAML (``data:`` section of a LightningCLI config)::
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import importlib
-from typing import Any
-
 import os
 from collections.abc import Iterator
+from typing import Any
 
 import lightning as L
 import torch
@@ -28,24 +25,14 @@ from torch.utils.data import Sampler
 from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import BaseTransform, Compose
 
+from proin_pyg.memory import keep_freed_memory as _keep_freed_memory
+
 from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
 from .transforms import InteractionGraph, RandomFlip, RandomHistoryMask
 
 def keep_freed_memory(worker_id: int | None = None) -> bool:
-    """Make glibc keep freed memory in the process (``worker_init_fn`` of the loaders).
-
-    Batches allocate several MB of fresh tensors each; by default glibc serves those with mmap
-    and unmaps them on free, so every batch page-faults its memory in again (about a quarter of
-    the collation time). Raising the mmap and trim thresholds keeps that memory reused instead.
-    Returns False (and changes nothing) where glibc's ``mallopt`` is unavailable.
-    """
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    return bool(mallopt(m_mmap_threshold, 256 << 20)) and bool(mallopt(m_trim_threshold, 512 << 20))
+    """``worker_init_fn`` of the loaders: :func:`proin_pyg.memory.keep_freed_memory` with 256 MB."""
+    return _keep_freed_memory(256 << 20)
 
 
 class EpochRandomSampler(Sampler[int]):
