@@ -11,6 +11,7 @@ from typing import Sequence
 import numpy as np
 import scipy.sparse as sp
 import torch
+from torch import Tensor
 from torch_geometric.data import HeteroData
 
 SEG_LEN = 2.5
@@ -189,3 +190,18 @@ def random_scene(num_agents: int, num_lanes: int, hist: int = 20, fut: int = 30,
     data["lane", "to", "mode"].edge_index = l2m
     data["lane", "to", "mode"].edge_attr = data["lane", "to", "agent"].edge_attr.repeat_interleave(k, 0)
     return data
+
+
+def assert_graph_equal(a, b) -> None:
+    """Same stores, attribute names (in order), dtypes and values."""
+    assert type(a) is type(b)
+    assert a.node_types == b.node_types and a.edge_types == b.edge_types
+    for sa, sb in zip(a.stores, b.stores):
+        assert list(sa.keys()) == list(sb.keys()), (sa._key, sa.keys(), sb.keys())
+        for key in sa.keys():
+            va, vb = sa[key], sb[key]
+            if isinstance(va, Tensor):
+                assert va.dtype == vb.dtype and va.shape == vb.shape, (sa._key, key)
+                assert torch.equal(va, vb), (sa._key, key)
+            else:
+                assert type(va) is type(vb) and va == vb, (sa._key, key)

@@ -17,22 +17,9 @@ from proin_pyg.data import (AV1_LANE_FEATURES, Argoverse1Dataset, Argoverse2Data
                             InteractionGraph, ScenarioDataModule, ScenarioError, ScenarioGraph,
                             build_av1_scene, decode_scene, encode_scene, load_scene, save_scene)
 
+from graphs import assert_graph_equal
+
 AV1_SAMPLE = ["2645", "3700", "3828", "3861", "4791"]
-
-
-def assert_graph_equal(a, b) -> None:
-    """Same stores, attribute names (in order), dtypes and values."""
-    assert type(a) is type(b)
-    assert a.node_types == b.node_types and a.edge_types == b.edge_types
-    for sa, sb in zip(a.stores, b.stores):
-        assert list(sa.keys()) == list(sb.keys()), (sa._key, sa.keys(), sb.keys())
-        for key in sa.keys():
-            va, vb = sa[key], sb[key]
-            if isinstance(va, Tensor):
-                assert va.dtype == vb.dtype and va.shape == vb.shape, (sa._key, key)
-                assert torch.equal(va, vb), (sa._key, key)
-            else:
-                assert type(va) is type(vb) and va == vb, (sa._key, key)
 
 
 @pytest.fixture()

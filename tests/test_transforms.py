@@ -12,6 +12,8 @@ from proin_pyg.data import (AV1_LANE_FEATURES, AV2_LANE_FEATURES, AddAgentAgentE
                             RandomFlip, RandomHistoryMask, ScenarioGraph)
 from proin_pyg.data.transforms import flip_permutation, mask_history
 
+from graphs import assert_graph_equal
+
 T = 10
 
 # Lane node positions (scene frame): see test_lane_agent_dynamic_range for which agent sees which.
@@ -63,21 +65,6 @@ def make_scene(names: list[str] = AV1_LANE_FEATURES) -> ScenarioGraph:
     data["lane", "left", "lane"].edge_index = torch.tensor([[0, 1], [5, 6]])
     data["lane", "right", "lane"].edge_index = torch.tensor([[6], [1]])
     return data
-
-
-def assert_graph_equal(a, b) -> None:
-    """Same stores, attribute names (in order), dtypes and values."""
-    assert type(a) is type(b)
-    assert a.node_types == b.node_types and a.edge_types == b.edge_types
-    for sa, sb in zip(a.stores, b.stores):
-        assert list(sa.keys()) == list(sb.keys()), (sa._key, sa.keys(), sb.keys())
-        for key in sa.keys():
-            va, vb = sa[key], sb[key]
-            if isinstance(va, Tensor):
-                assert va.dtype == vb.dtype and va.shape == vb.shape, (sa._key, key)
-                assert torch.equal(va, vb), (sa._key, key)
-            else:
-                assert type(va) is type(vb) and va == vb, (sa._key, key)
 
 
 def edges(data, edge_type) -> list[tuple[int, int]]:

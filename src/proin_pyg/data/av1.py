@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 
 from .errors import ScenarioError
-from .types import LaneMap, Tracks
+from .types import LaneMap, Tracks, index_tracks
 
 AGENT_TYPES = ["AV", "AGENT", "OTHERS"]
 LANE_FEATURES = ["turn_left", "turn_right", "is_intersection", "has_traffic_control"]
@@ -86,15 +86,9 @@ def read_av1_csv(path: str | os.PathLike[str], num_hist: int = 20,
                                   f"or {num_hist + num_future}")
 
     id_names, id_codes = _dictionary_codes(table.column("TRACK_ID"))
-    order = sorted(range(len(id_names)), key=id_names.__getitem__)
-    rank = np.empty(len(order), dtype=np.int64)
-    rank[order] = np.arange(len(order))
-    track_ids = [id_names[i] for i in order]
-    track = rank[id_codes]
+    track_ids, track = index_tracks(path, id_names, id_codes, step, num_steps, "TRACK_ID and TIMESTAMP")
     num_tracks = len(track_ids)
     cell = track * num_steps + step
-    if np.bincount(cell, minlength=num_tracks * num_steps).max() > 1:
-        raise ScenarioError(path, "duplicate rows (same TRACK_ID and TIMESTAMP)")
 
     type_names, codes = _dictionary_codes(table.column("OBJECT_TYPE"))
     track_code = np.empty(num_tracks, dtype=codes.dtype)

@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import ScenarioError
-from .types import LaneMap, Tracks, gather_ranges
+from .types import LaneMap, Tracks, gather_ranges, index_tracks
 
 OBJECT_TYPES = ["vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
                 "construction", "riderless_bicycle", "unknown"]
@@ -88,15 +88,9 @@ def read_av2_scenario(parquet_path: str | os.PathLike[str], num_hist: int = NUM_
         raise ScenarioError(path, "NaN or infinite position values")
 
     names, codes = _codes(table.column("track_id"))
-    order = sorted(range(len(names)), key=names.__getitem__)
-    rank = np.empty(len(order), dtype=np.int64)
-    rank[order] = np.arange(len(order))
-    track_ids = [names[i] for i in order]
-    track = rank[codes]
+    track_ids, track = index_tracks(path, names, codes, step, num_steps, "track_id and timestep")
     num_tracks = len(track_ids)
     cell = track * num_steps + step
-    if np.bincount(cell, minlength=num_tracks * num_steps).max() > 1:
-        raise ScenarioError(path, "duplicate rows (same track_id and timestep)")
 
     type_names, type_codes = _codes(table.column("object_type"))
     category = table.column("object_category").to_numpy()

@@ -173,3 +173,28 @@ class LaneMap:
                 attributes=dict(zip(self.feature_names, self.attributes[r].tolist())),
             ))
         return lanes
+
+
+def index_tracks(path: object, names: list[str], codes: np.ndarray, step: np.ndarray, num_steps: int,
+                 key: str) -> tuple[list[str], np.ndarray]:
+    """Sort track ids and index every row by (track, step); shared by the AV1 and AV2 readers.
+
+    Args:
+        path: the file (for the error message).
+        names: distinct track ids; codes: [R] index into ``names`` per row; step: [R] step per row.
+        key: how the file calls the pair, for the message (e.g. ``"TRACK_ID and TIMESTAMP"``).
+    Returns:
+        track ids in sorted order and [R] the row's index into them.
+    Raises:
+        ScenarioError: two rows for the same track and step.
+    """
+    from .errors import ScenarioError
+
+    order = sorted(range(len(names)), key=names.__getitem__)
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    track = rank[codes]
+    cell = track * num_steps + step
+    if np.bincount(cell, minlength=len(order) * num_steps).max() > 1:
+        raise ScenarioError(path, f"duplicate rows (same {key})")
+    return [names[i] for i in order], track
