@@ -359,3 +359,42 @@ def test_cli(tmp_path: Path) -> None:
     assert len(list((tmp_path / "val" / "data").glob("*.csv"))) == 1
     with pytest.raises(SystemExit):
         main_synth(["--format", "av3", "--out", str(tmp_path), "--scenes", "1"])
+
+
+# ------------------------------------------------------------------------------------------------
+# the project readers and datasets (the code path real data takes)
+# ------------------------------------------------------------------------------------------------
+def test_av1_through_project_readers(av1_dir: Path) -> None:
+    from proin_pyg.data.av1 import load_city_map, read_av1_csv
+    from proin_pyg.data.datasets import Argoverse1Dataset
+
+    city = load_city_map(av1_dir / "map_files", "SYN")
+    assert city.city_id == 10000 and city.lanes.num_lanes == city.bbox.shape[0]
+    assert city.lanes.suc.shape[1] > 0 and (city.lanes.left >= 0).any()
+    for path in sorted(av1_dir.glob("*/data/*.csv")):
+        tracks = read_av1_csv(path)
+        assert tracks.city == "SYN" and tracks.num_steps == (20 if path.parts[-3] == "test_obs" else 50)
+        assert tracks.valid[tracks.focal_index].all()
+        x, y = tracks.positions[tracks.focal_index, 19]
+        assert 30 <= len(city.lanes_in_box(x - 100, y - 100, x + 100, y + 100)) <= 600
+    for split, count in (("train", 6), ("val", 3), ("test_obs", 3)):
+        ds = Argoverse1Dataset(av1_dir, split, strict=True, log=False)
+        assert len(ds) == count and not ds.skipped
+        assert bool(ds[0]["agent"].y_valid.any()) == (split != "test_obs")
+
+
+def test_av2_through_project_readers(av2_dir: Path) -> None:
+    from proin_pyg.data.av2 import read_av2_map, read_av2_scenario
+    from proin_pyg.data.datasets import Argoverse2Dataset
+
+    for split in ("train", "val", "test"):
+        for d in _scenario_dirs(av2_dir, split):
+            tracks = read_av2_scenario(d / f"scenario_{d.name}.parquet")
+            assert tracks.scenario_id == d.name and tracks.city == "synthetic"
+            assert tracks.num_steps == (50 if split == "test" else 110)
+            assert tracks.valid[tracks.focal_index].all() and tracks.types[tracks.focal_index] == "vehicle"
+            lanes, _ = read_av2_map(d / f"log_map_archive_{d.name}.json")
+            assert lanes.num_lanes >= 30 and lanes.attributes[:, 0].any()  # some intersection lanes
+        ds = Argoverse2Dataset(av2_dir, split, strict=True, log=False)
+        assert len(ds) == len(_scenario_dirs(av2_dir, split)) and not ds.skipped
+        assert bool(ds[0]["agent"].y_valid.any()) == (split != "test")
