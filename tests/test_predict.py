@@ -101,3 +101,35 @@ def test_plot_command_writes_scene_and_attention_pngs(generated_root: Path, cli_
     pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
     assert len(pngs) == 4 and sum(p.endswith("_attention.png") for p in pngs) == 2
     assert all(imread(tmp_path / "plots" / p).size > 0 for p in pngs)
+
+
+def test_predict_writes_the_av2_challenge_parquet(shared_data: Path, tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "av2"
+    for split in ("train", "val", "test"):
+        shutil.copytree(shared_data / "argoverse2" / split, root / split)
+    monkeypatch.chdir(tmp_path)
+    common = ["--data.init_args.root", str(root), "--data.init_args.num_workers", "0",
+              "--data.init_args.process_workers", "0", "--data.init_args.batch_size", "4",
+              "--model.init_args.model.init_args.hidden", "16", "--trainer.enable_progress_bar", "false",
+              "--trainer.accelerator", "cpu", "--trainer.devices", "1"]
+    main(["fit", "-c", str(REPO / "conf" / "av2.yaml"), *common, "--trainer.max_epochs", "1",
+          "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"])
+    ckpt = next(iter(sorted(Path(tmp_path / "runs" / "av2").rglob("last.ckpt"))))
+    out = tmp_path / "runs" / "av2" / "submission" / "proin_av2.parquet"
+    main(["predict", "-c", str(REPO / "conf" / "av2.yaml"), *common, "--ckpt_path", str(ckpt)])
+    table = pq.read_table(out)
+    assert table.column_names == ["scenario_id", "track_id", "probability", "predicted_trajectory_x",
+                                  "predicted_trajectory_y"]
+    frame = table.to_pandas()
+    test_ids = sorted(p.name for p in (root / "test").iterdir())
+    assert sorted(frame.scenario_id.unique()) == test_ids and len(frame) == 6 * len(test_ids)
+    raw = pq.read_table(next((root / "test" / test_ids[0]).glob("scenario_*.parquet"))).to_pandas()
+    assert set(frame.track_id) == {raw.focal_track_id.iloc[0]}
+    assert np.isclose(frame.probability.sum(), len(test_ids))
+    assert all(len(x) == 60 and len(y) == 60 for x, y in zip(frame.predicted_trajectory_x,
+                                                              frame.predicted_trajectory_y))

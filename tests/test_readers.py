@@ -390,3 +390,9 @@ def test_av2_bad_map(av2_root: Path, tmp_path: Path, case: str) -> None:
                "one_point": "one-point centerline", "no_lanes_key": "lane_segments"}[case]
     with pytest.raises(ScenarioError, match=f"{re.escape(str(path))}: .*{problem}"):
         av2.read_av2_map(path)
+
+
+def test_missing_city_map_names_folder_and_city(fixture_map_dir: Path) -> None:
+    # the fixture folder holds PIT only
+    with pytest.raises(ScenarioError, match=f"{re.escape(str(fixture_map_dir))}: .*'MIA'"):
+        av1.load_city_map(fixture_map_dir, "MIA")

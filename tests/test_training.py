@@ -139,3 +139,19 @@ def test_constant_velocity_extrapolates_last_displacement(generated_root: Path) 
     expected = agent.pos[:, None] + torch.arange(1, 31)[None, :, None] * step[:, None]
     assert out.traj.shape == (1, agent.num_nodes, 1, 30, 2)
     assert torch.allclose(out.traj[0, :, 0], expected) and torch.all(out.prob == 1)
+
+
+def test_self_ensemble_is_trained_per_head_and_evaluated_clustered(generated_root: Path, tmp_path: Path) -> None:
+    pl.seed_everything(0)
+    module = ProInModule(ProIn(**SMALL, num_heads=3), lr_schedule=[[0, 1e-3]])
+    batch = fixed_batch(generated_root)
+    out = module.model(batch)
+    assert out.traj.shape[:3] == (3, batch["agent"].num_nodes, 6)
+    traj, prob = module.predict_modes(batch)  # 3 x 6 trajectories clustered into 6
+    assert traj.shape == (batch["agent"].num_nodes, 6, 30, 2)
+    assert torch.allclose(prob.sum(-1), torch.ones(prob.shape[0]), atol=1e-5)
+    dm = datamodule(generated_root)
+    t = trainer(tmp_path, max_epochs=1, limit_train_batches=1, limit_val_batches=1)
+    t.fit(module, datamodule=dm)
+    metrics = t.validate(module, datamodule=dm, verbose=False)[0]
+    assert metrics["val_minFDE_6"] <= metrics["val_minFDE_1"] + 1e-6
