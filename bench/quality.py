@@ -84,7 +84,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=None, help="default: the demo's max_epochs")
     parser.add_argument("--stage2-start", type=int, default=None, help="default: the demo's")
     parser.add_argument("--hidden", type=int, default=None, help="default: the demo's")
-    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--batch-size", type=int, default=None, help="default: the demo's")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--cache", type=Path, default=REPO / "data" / "bench")
@@ -92,13 +92,15 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = demo_config()
+    args.batch_size = args.batch_size or cfg["data"]["init_args"]["batch_size"]
     epochs = args.epochs or cfg["trainer"]["max_epochs"]
     module_args = dict(cfg["model"]["init_args"])
     module_args.pop("model")
     if args.stage2_start is not None:
         module_args["stage2_start_epoch"] = args.stage2_start
     if args.epochs and args.epochs != cfg["trainer"]["max_epochs"]:
-        module_args["lr_schedule"] = [[0, 1e-3], [max(epochs - 1, 1), 1e-4]]
+        lr = module_args["lr_schedule"][0][1]
+        module_args["lr_schedule"] = [[0, lr], [max(epochs - 1, 1), lr / 10]]
     dm = datamodule(args, cfg)
     rows: list[tuple[str, dict[str, float], float]] = []
     for name in args.variants.split(","):

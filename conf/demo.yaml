@@ -38,8 +38,9 @@ model:
         hidden: 64
         lane_attr_dim: 4
         dilations: [1, 2, 4]
-    # the paper's two stages, compressed: stage 1 on epochs 0-2, stage 2 on 3-7, lr 1e-4 for the last
-    lr_schedule: [[0, 0.001], [7, 0.0001]]
+    # the paper's two stages, compressed: stage 1 on epochs 0-2, stage 2 on 3-7; with ~400 steps in
+    # all (not the paper's ~500k) a higher learning rate, 3e-3, then 3e-4 for the last epoch
+    lr_schedule: [[0, 0.003], [7, 0.0003]]
     stage2_start_epoch: 3
 data:
   class_path: proin_pyg.data.generated.GeneratedDataModule
@@ -48,7 +49,7 @@ data:
     root: data/synthetic/av1
     num_scenes: 1250
     seed: 0
-    batch_size: 32
+    batch_size: 16
     num_workers: 1
     test_split: val
     predict_split: test_obs
