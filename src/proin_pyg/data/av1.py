@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
-from .errors import ScenarioError
+from .errors import ScenarioError, check_complete
 from .types import LaneMap, Tracks, index_tracks
 
 AGENT_TYPES = ["AV", "AGENT", "OTHERS"]
@@ -42,11 +42,7 @@ def _read_csv_table(path: str) -> pa.Table:
         raise ScenarioError(path, "file not found") from None
     except (pa.ArrowInvalid, pa.ArrowKeyError, KeyError, ValueError, OSError) as exc:
         raise ScenarioError(path, f"malformed CSV ({exc})") from None
-    if table.num_rows == 0:
-        raise ScenarioError(path, "no rows")
-    for name in _CSV_COLUMNS:
-        if table.column(name).null_count:
-            raise ScenarioError(path, f"missing values in column {name}")
+    check_complete(path, table, _CSV_COLUMNS)
     return table
 
 

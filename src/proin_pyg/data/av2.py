@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .errors import ScenarioError
+from .errors import ScenarioError, check_complete
 from .types import LaneMap, Tracks, gather_ranges, index_tracks
 
 OBJECT_TYPES = ["vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
@@ -45,11 +45,7 @@ def _read_table(path: str) -> pa.Table:
         raise ScenarioError(path, "file not found") from None
     except (pa.ArrowException, OSError) as exc:
         raise ScenarioError(path, f"malformed parquet ({exc})") from None
-    if table.num_rows == 0:
-        raise ScenarioError(path, "no rows")
-    for name in _COLUMNS:
-        if table.column(name).null_count:
-            raise ScenarioError(path, f"missing values in column {name}")
+    check_complete(path, table, _COLUMNS)
     return table
 
 

@@ -2,6 +2,11 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import pyarrow
 
 
 class ScenarioError(ValueError):
@@ -22,3 +27,12 @@ class ScenarioError(ValueError):
     def __reduce__(self) -> tuple[type, tuple[str, str]]:
         # Keeps the two-argument constructor picklable (DataLoader workers pickle exceptions).
         return (type(self), (self.path, self.problem))
+
+
+def check_complete(path: str | os.PathLike[str], table: "pyarrow.Table", columns: Sequence[str]) -> None:
+    """Raise :class:`ScenarioError` when a freshly read table has no rows or nulls in ``columns``."""
+    if table.num_rows == 0:
+        raise ScenarioError(path, "no rows")
+    for name in columns:
+        if table.column(name).null_count:
+            raise ScenarioError(path, f"missing values in column {name}")
