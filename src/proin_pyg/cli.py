@@ -68,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         subclass_mode_model=True,
         subclass_mode_data=True,
         save_config_kwargs={"overwrite": True},
-        args=args,
+        args=None if argv is None else args,  # None: LightningCLI reads sys.argv itself
         auto_configure_optimizers=False,
     )
     return 0
