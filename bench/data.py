@@ -87,7 +87,6 @@ def loading_rate(kind: str, root: Path, map_dir: Path | None, epochs: int) -> tu
     from torch_geometric.loader import DataLoader
 
     from proin_pyg.data import Argoverse1Dataset, Argoverse2Dataset, InteractionGraph
-
     from proin_pyg.data.datamodule import keep_freed_memory
 
     torch.set_num_threads(1)  # as in a DataLoader worker ...
@@ -117,12 +116,17 @@ def main() -> None:
         kind, root, workers, map_dir = args.child
         child_process(kind, root, int(workers), map_dir or None)
         return
+    print_table(collect(args.data, args.repeat, args.epochs))
+
+
+def collect(data: Path, repeat: int, epochs: int) -> list[dict]:
+    """One row per dataset (av1, av2) with processing, memory, size and loading figures."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for kind in ("av1", "av2"):
             make = make_av1_root if kind == "av1" else make_av2_root
-            root = make(args.data, Path(tmp) / kind, args.repeat)
-            map_dir = args.data / "argoverse1" / "map_files" if kind == "av1" else None
+            root = make(data, Path(tmp) / kind, repeat)
+            map_dir = data / "argoverse1" / "map_files" if kind == "av1" else None
             row: dict = {"dataset": kind}
             for workers in (1, 2):
                 stats = run_processing(kind, root, workers, map_dir)
@@ -130,9 +134,9 @@ def main() -> None:
                 row[f"steady{workers}"] = 1.0 / stats["median"]
                 row[f"rss{workers}"] = stats["rss_mb"]
                 row.update(n=stats["n"], bytes_mean=stats["bytes_mean"], bytes_max=stats["bytes_max"])
-            row["load_wall"], row["load_cpu"] = loading_rate(kind, root, map_dir, args.epochs)
+            row["load_wall"], row["load_cpu"] = loading_rate(kind, root, map_dir, epochs)
             rows.append(row)
-    print_table(rows)
+    return rows
 
 
 def print_table(rows: list[dict]) -> None:

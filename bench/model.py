@@ -3,13 +3,16 @@
     python bench/model.py [--threads 2] [--iters 5] [--real]
 
 Scenes come from tests/graphs.random_scene sized like real scenes (AV1: 17 agents, 1,100 lane
-nodes; AV2: 40 agents, 500 lane nodes), or, with ``--real [DIR]``, the AV1 presets use the real
-AV1 sample CSVs under DIR/argoverse1 (default ../shared/data) built by proin_pyg.data.
+nodes; AV2: 40 agents, 500 lane nodes), or, with ``--real [DIR]``, the real AV1 sample CSVs under
+DIR/argoverse1 and AV2 train + val scenarios under DIR/argoverse2 (default ../shared/data), built
+by proin_pyg.data. Training peak RSS is measured in a fresh process per preset.
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -53,9 +56,24 @@ def real_av1_scenes(root: Path, count: int) -> list[HeteroData]:
     return [built[i % len(built)] for i in range(count)]
 
 
+def real_av2_scenes(root: Path, count: int) -> list[HeteroData]:
+    """The real AV2 train + val scenarios under ``root``, cycled to ``count`` scenes."""
+    from proin_pyg.data.scene import build_av2_scene
+    from proin_pyg.data.transforms import InteractionGraph
+
+    folders = sorted(p for split in ("train", "val") for p in (root / split).iterdir() if p.is_dir())
+    if not folders:
+        raise SystemExit(f"--real: no AV2 scenarios under {root}")
+    transform = InteractionGraph()
+    built = [transform(build_av2_scene(f)) for f in folders[:count]]
+    return [built[i % len(built)] for i in range(count)]
+
+
 def scenes(kw: dict, count: int, real: Path | None) -> list[HeteroData]:
     if real is not None and kw["hist"] == 20:
         return real_av1_scenes(real / "argoverse1", count)
+    if real is not None and kw["hist"] == 50:
+        return real_av2_scenes(real / "argoverse2", count)
     sizes = [(max(1, kw["num_agents"] + d), max(10, kw["num_lanes"] + 10 * d))
              for d in (-4, -2, 0, 2, 4)]  # a little size variation around the typical scene
     out = []
@@ -113,39 +131,63 @@ def edge_summary(batch: HeteroData) -> str:
             f"a2l {e.get('a2l', 0) / n:.0f}, l2m {e.get('l2m', 0) / n:.0f} edges")
 
 
+def train_peak_rss(name: str, batch_size: int, threads: int, real: str | None, mallopt: bool) -> float:
+    """Peak RSS (MB) of a fresh process that builds the batch and runs training steps."""
+    cmd = [sys.executable, __file__, "--child-rss", name, "--batch", str(batch_size),
+           "--threads", str(threads)] + (["--real", real] if real else []) + ([] if mallopt else ["--no-mallopt"])
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | None = None,
+            only: str | None = None, rss: bool = True, mallopt: bool = True) -> list[dict]:
+    """One row per preset: training scenes/s, latencies, parameters and (optionally) peak RSS."""
+    torch.set_num_threads(threads)
+    rows = []
+    for name, (model_kw, scene_kw) in PRESETS.items():
+        if only and only not in name:
+            continue
+        torch.manual_seed(0)
+        model = ProIn(**model_kw)
+        data = scenes(scene_kw, batch_size, Path(real) if real else None)
+        batch = next(iter(DataLoader(data, batch_size=batch_size)))
+        print(f"{name}: {edge_summary(batch)}", flush=True)
+        train, train_best = bench_train(model, batch, iters)
+        p50, p90, best, b32 = bench_infer(model, data, batch, iters)
+        rows.append(dict(name=name, train=train, train_best=train_best, p50=p50, p90=p90, best=best,
+                         b32=b32, params=sum(p.numel() for p in model.parameters()),
+                         rss=train_peak_rss(name, batch_size, threads, real, mallopt) if rss else float("nan")))
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--real", nargs="?", const=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
-                    default=None, help="use the real AV1 samples in this folder (AV2 stays random)")
+                    default=None, help="use the real AV1 and AV2 samples in this folder")
     ap.add_argument("--only", default=None, help="run one preset (substring match)")
     ap.add_argument("--no-mallopt", action="store_true", help="keep glibc's default mmap threshold")
+    ap.add_argument("--child-rss", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
     mallopt = False if args.no_mallopt else keep_freed_memory()
-    rows = []
-    for name, (model_kw, scene_kw) in PRESETS.items():
-        if args.only and args.only not in name:
-            continue
-        torch.manual_seed(0)
-        model = ProIn(**model_kw)
+    if args.child_rss:
+        torch.set_num_threads(args.threads)
+        model_kw, scene_kw = PRESETS[args.child_rss]
         data = scenes(scene_kw, args.batch, Path(args.real) if args.real else None)
-        batch = next(iter(DataLoader(data, batch_size=args.batch)))
-        print(f"{name}: {edge_summary(batch)}", flush=True)
-        train, train_best = bench_train(model, batch, args.iters)
-        p50, p90, best, b32 = bench_infer(model, data, batch, args.iters)
-        params = sum(p.numel() for p in model.parameters())
-        rows.append((name, train, train_best, p50, p90, best, b32, params))
+        bench_train(ProIn(**model_kw), next(iter(DataLoader(data, batch_size=args.batch))), 2)
+        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+        return
+    rows = collect(args.threads, args.iters, args.batch, args.real, args.only, mallopt=mallopt)
     print(f"\ntorch {torch.__version__}, {args.threads} threads, batch {args.batch}, "
-          f"mallopt {'on' if mallopt else 'off'}, {'real AV1' if args.real else 'random'} scenes "
+          f"mallopt {'on' if mallopt else 'off'}, {'real' if args.real else 'random'} scenes "
           "(median; best iteration in brackets)")
-    print(f"| preset | train scenes/s | b1 p50 ms | b1 p90 ms | b{args.batch} ms | params |")
-    print("|---|---|---|---|---|---|")
-    for name, train, train_best, p50, p90, best, b32, params in rows:
-        print(f"| {name} | {train:.1f} ({train_best:.1f}) | {p50:.1f} ({best:.1f}) | {p90:.1f} | "
-              f"{b32:.0f} | {params / 1e6:.2f} M |")
+    print(f"| preset | train scenes/s | train peak RSS MB | b1 p50 ms | b1 p90 ms | b{args.batch} ms | params |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['name']} | {r['train']:.1f} ({r['train_best']:.1f}) | {r['rss']:.0f} | {r['p50']:.1f} "
+              f"({r['best']:.1f}) | {r['p90']:.1f} | {r['b32']:.0f} | {r['params'] / 1e6:.2f} M |")
 
 
 if __name__ == "__main__":

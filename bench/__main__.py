@@ -1,0 +1,76 @@
+"""The whole benchmark suite in one table: ``python -m bench`` (from the repository root).
+
+Runs the data pipeline (bench/data.py) and the network (bench/model.py) on the real samples in
+../shared/data (``PROIN_SHARED_DATA`` overrides) with 2 threads, and prints each figure beside
+the reference figure of issue 7 (LaneGCN, HiVT and QCNet on the same kind of machine) and the
+target. About 5 to 10 minutes on 2 cores.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import data as data_bench  # noqa: E402
+import model as model_bench  # noqa: E402
+
+SHARED = Path(os.environ.get("PROIN_SHARED_DATA", HERE.parents[0].parent / "shared" / "data"))
+
+
+def rows_for(data_rows: list[dict], model_rows: list[dict]) -> list[tuple[str, float, float, str, str]]:
+    """(figure, ours, reference, 'higher'|'lower' is better, target) rows."""
+    d = {r["dataset"]: r for r in data_rows}
+    m = {r["name"]: r for r in model_rows}
+    out = [
+        ("AV1 processing, scenes/s per process (1 worker)", d["av1"]["e2e1"], 11.5, "higher", ">= 10x"),
+        ("AV1 processing, scenes/s per process (2 workers)", d["av1"]["e2e2"], 11.5, "higher", ">= 10x"),
+        ("AV1 processing peak RSS per worker, MB", d["av1"]["rss1"], 700.0, "lower", "<= 1024 MB"),
+        ("AV1 bytes per processed scene, KB", d["av1"]["bytes_mean"] / 1e3, 192.0, "lower", "<= 50 KB"),
+        ("AV2 processing, scenes/s per process (1 worker)", d["av2"]["e2e1"], 27.2, "higher", ">= 5x"),
+        ("AV2 processing, scenes/s per process (2 workers)", d["av2"]["e2e2"], 27.2, "higher", ">= 5x"),
+        ("AV2 bytes per processed scene, KB", d["av2"]["bytes_mean"] / 1e3, 192.0, "lower", "<= 50 KB"),
+        ("AV1 loading, scenes/s per worker", d["av1"]["load_wall"], float("nan"), "higher", ">= 1000"),
+        ("AV2 loading, scenes/s per worker", d["av2"]["load_wall"], float("nan"), "higher", ">= 1000"),
+    ]
+    for name in ("AV1 full", "AV2 full", "AV1 one-stage"):
+        if name in m:
+            r = m[name]
+            ref = 5.96 if name.startswith("AV1") else float("nan")
+            out += [(f"{name}: training scenes/s, batch 32", r["train"], ref, "higher", ">= 2x"),
+                    (f"{name}: training peak RSS, MB", r["rss"], 6600.0 if name.startswith("AV1") else float("nan"),
+                     "lower", "<= 1/3"),
+                    (f"{name}: inference batch 1 p50, ms", r["p50"], 49.5 if name.startswith("AV1") else float("nan"),
+                     "lower", "<= 1/2"),
+                    (f"{name}: inference batch 1 p90, ms", r["p90"], 65.0 if name.startswith("AV1") else float("nan"),
+                     "lower", ""),
+                    (f"{name}: inference batch 32, ms", r["b32"], 1320.0 if name.startswith("AV1") else float("nan"),
+                     "lower", "")]
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeat", type=int, default=10, help="copies of each real scene set (data)")
+    parser.add_argument("--iters", type=int, default=5, help="timed iterations (network)")
+    args = parser.parse_args()
+    model_bench.keep_freed_memory()
+    data_rows = data_bench.collect(SHARED, args.repeat, epochs=2)
+    model_rows = model_bench.collect(threads=2, iters=args.iters, batch_size=32, real=str(SHARED))
+    print("\n| figure | proin_pyg | reference | ratio | target |")
+    print("|---|---|---|---|---|")
+    for figure, ours, ref, better, target in rows_for(data_rows, model_rows):
+        ratio = ours / ref if better == "higher" else ref / ours
+        ratio_s = "" if math.isnan(ratio) else f"{ratio:.1f}x {'faster' if better == 'higher' else 'smaller'}"
+        ref_s = "" if math.isnan(ref) else f"{ref:g}"
+        print(f"| {figure} | {ours:.1f} | {ref_s} | {ratio_s} | {target} |")
+    print("\nreferences: LaneGCN (AV1 processing, training, inference, 700 MB city map), QCNet (AV2 "
+          "processing), HiVT/QCNet (192 KB per scene); 2-core CPU, 2 threads, torch 2.13 CPU")
+
+
+if __name__ == "__main__":
+    main()
