@@ -83,42 +83,56 @@ def scenes(kw: dict, count: int, real: Path | None) -> list[HeteroData]:
     return out
 
 
-def bench_train(model: ProIn, batch: HeteroData, iters: int) -> tuple[float, float]:
+def _now() -> float:
+    """Wall clock after the device has finished its queued work."""
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+    return time.perf_counter()
+
+
+def _autocast(amp: bool, device: torch.device):  # noqa: ANN202 - a context manager
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp)
+
+
+def bench_train(model: ProIn, batch: HeteroData, iters: int, amp: bool = False) -> tuple[float, float]:
     """Scenes per second of forward + backward + Adam step: (median, best iteration)."""
     opt = torch.optim.Adam(model.parameters(), 1e-3, foreach=True)
     model.train()
     times = []
     for it in range(iters + 1):
-        t0 = time.perf_counter()
-        out = model(batch)
+        t0 = _now()
+        with _autocast(amp, batch["agent"].x.device):
+            out = model(batch)
         valid = batch["agent"].y_valid[None, :, None, :, None]
         loss = ((out.traj - batch["agent"].y[None, :, None]).abs() * valid).mean() + out.logits.mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         if it:  # first iteration is warm-up
-            times.append(time.perf_counter() - t0)
+            times.append(_now() - t0)
     return batch.num_graphs / statistics.median(times), batch.num_graphs / min(times)
 
 
 @torch.no_grad()
-def bench_infer(model: ProIn, data: list[HeteroData], batch: HeteroData, iters: int
-                ) -> tuple[float, float, float]:
+def bench_infer(model: ProIn, data: list[HeteroData], batch: HeteroData, iters: int, amp: bool = False
+                ) -> tuple[float, float, float, float]:
     """(batch-1 p50 ms, batch-1 p90 ms, batch-1 best ms, batch-32 median ms)."""
     model.eval()
     single = []
     for i in range(max(iters * 4, 20) + 2):
-        t0 = time.perf_counter()
-        model(data[i % len(data)])
+        t0 = _now()
+        with _autocast(amp, batch["agent"].x.device):
+            model(data[i % len(data)])
         if i >= 2:
-            single.append((time.perf_counter() - t0) * 1e3)
+            single.append((_now() - t0) * 1e3)
     q = statistics.quantiles(single, n=10)
     full = []
     for i in range(iters + 1):
-        t0 = time.perf_counter()
-        model(batch)
+        t0 = _now()
+        with _autocast(amp, batch["agent"].x.device):
+            model(batch)
         if i:
-            full.append((time.perf_counter() - t0) * 1e3)
+            full.append((_now() - t0) * 1e3)
     return statistics.median(single), q[8], min(single), statistics.median(full)
 
 
@@ -140,7 +154,8 @@ def train_peak_rss(name: str, batch_size: int, threads: int, real: str | None, m
 
 
 def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | None = None,
-            only: str | None = None, rss: bool = True, mallopt: bool = True) -> list[dict]:
+            only: str | None = None, rss: bool = True, mallopt: bool = True, device: str = "cpu",
+            amp: bool = False) -> list[dict]:
     """One row per preset: training scenes/s, latencies, parameters and (optionally) peak RSS."""
     torch.set_num_threads(threads)
     rows = []
@@ -148,12 +163,13 @@ def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | 
         if only and only not in name:
             continue
         torch.manual_seed(0)
-        model = ProIn(**model_kw)
-        data = scenes(scene_kw, batch_size, Path(real) if real else None)
+        dev = torch.device(device)
+        model = ProIn(**model_kw).to(dev)
+        data = [d.to(dev) for d in scenes(scene_kw, batch_size, Path(real) if real else None)]
         batch = next(iter(DataLoader(data, batch_size=batch_size)))
         print(f"{name}: {edge_summary(batch)}", flush=True)
-        train, train_best = bench_train(model, batch, iters)
-        p50, p90, best, b32 = bench_infer(model, data, batch, iters)
+        train, train_best = bench_train(model, batch, iters, amp)
+        p50, p90, best, b32 = bench_infer(model, data, batch, iters, amp)
         rows.append(dict(name=name, train=train, train_best=train_best, p50=p50, p90=p90, best=best,
                          b32=b32, params=sum(p.numel() for p in model.parameters()),
                          rss=train_peak_rss(name, batch_size, threads, real, mallopt) if rss else float("nan")))
@@ -169,6 +185,8 @@ def main() -> None:
                     default=None, help="use the real AV1 and AV2 samples in this folder")
     ap.add_argument("--only", default=None, help="run one preset (substring match)")
     ap.add_argument("--no-mallopt", action="store_true", help="keep glibc's default mmap threshold")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda")
+    ap.add_argument("--amp", action="store_true", help="bfloat16 autocast")
     ap.add_argument("--child-rss", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     mallopt = False if args.no_mallopt else keep_freed_memory()
@@ -179,8 +197,10 @@ def main() -> None:
         bench_train(ProIn(**model_kw), next(iter(DataLoader(data, batch_size=args.batch))), 2)
         print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         return
-    rows = collect(args.threads, args.iters, args.batch, args.real, args.only, mallopt=mallopt)
-    print(f"\ntorch {torch.__version__}, {args.threads} threads, batch {args.batch}, "
+    rows = collect(args.threads, args.iters, args.batch, args.real, args.only, rss=args.device == "cpu",
+                   mallopt=mallopt, device=args.device, amp=args.amp)
+    print(f"\ntorch {torch.__version__}, {args.device}{' bf16 autocast' if args.amp else ''}, "
+          f"{args.threads} threads, batch {args.batch}, "
           f"mallopt {'on' if mallopt else 'off'}, {'real' if args.real else 'random'} scenes "
           "(median; best iteration in brackets)")
     print(f"| preset | train scenes/s | train peak RSS MB | b1 p50 ms | b1 p90 ms | b{args.batch} ms | params |")
