@@ -27,12 +27,16 @@ def rows_for(data_rows: list[dict], model_rows: list[dict]) -> list[tuple[str, f
     d = {r["dataset"]: r for r in data_rows}
     m = {r["name"]: r for r in model_rows}
     out = [
-        ("AV1 processing, scenes/s per process (1 worker)", d["av1"]["e2e1"], 11.5, "higher", ">= 10x"),
-        ("AV1 processing, scenes/s per process (2 workers)", d["av1"]["e2e2"], 11.5, "higher", ">= 10x"),
+        ("AV1 processing, scenes/s per process (1 worker, map parse and pool start included)",
+         d["av1"]["e2e1"], 11.5, "higher", ">= 10x"),
+        ("AV1 processing, scenes/s per process (1 worker, steady)", d["av1"]["steady1"], 11.5, "higher", ">= 10x"),
+        ("AV1 processing, scenes/s per process (2 workers, steady)", d["av1"]["steady2"], 11.5, "higher", ">= 10x"),
         ("AV1 processing peak RSS per worker, MB", d["av1"]["rss1"], 700.0, "lower", "<= 1024 MB"),
         ("AV1 bytes per processed scene, KB", d["av1"]["bytes_mean"] / 1e3, 192.0, "lower", "<= 50 KB"),
-        ("AV2 processing, scenes/s per process (1 worker)", d["av2"]["e2e1"], 27.2, "higher", ">= 5x"),
-        ("AV2 processing, scenes/s per process (2 workers)", d["av2"]["e2e2"], 27.2, "higher", ">= 5x"),
+        ("AV2 processing, scenes/s per process (1 worker, pool start included)", d["av2"]["e2e1"], 27.2,
+         "higher", ">= 5x"),
+        ("AV2 processing, scenes/s per process (1 worker, steady)", d["av2"]["steady1"], 27.2, "higher", ">= 5x"),
+        ("AV2 processing, scenes/s per process (2 workers, steady)", d["av2"]["steady2"], 27.2, "higher", ">= 5x"),
         ("AV2 bytes per processed scene, KB", d["av2"]["bytes_mean"] / 1e3, 192.0, "lower", "<= 50 KB"),
         ("AV1 loading, scenes/s per worker", d["av1"]["load_wall"], float("nan"), "higher", ">= 1000"),
         ("AV2 loading, scenes/s per worker", d["av2"]["load_wall"], float("nan"), "higher", ">= 1000"),
@@ -55,7 +59,7 @@ def rows_for(data_rows: list[dict], model_rows: list[dict]) -> list[tuple[str, f
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeat", type=int, default=10, help="copies of each real scene set (data)")
+    parser.add_argument("--repeat", type=int, default=20, help="copies of each real scene set (data)")
     parser.add_argument("--iters", type=int, default=5, help="timed iterations (network)")
     args = parser.parse_args()
     model_bench.keep_freed_memory()

@@ -145,6 +145,15 @@ def edge_summary(batch: HeteroData) -> str:
             f"a2l {e.get('a2l', 0) / n:.0f}, l2m {e.get('l2m', 0) / n:.0f} edges")
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM). Unlike ``ru_maxrss``, it is not inherited from the
+    parent across fork + exec, so a child started by a big parent reports its own peak."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def train_peak_rss(name: str, batch_size: int, threads: int, real: str | None, mallopt: bool) -> float:
     """Peak RSS (MB) of a fresh process that builds the batch and runs training steps."""
     cmd = [sys.executable, __file__, "--child-rss", name, "--batch", str(batch_size),
@@ -195,7 +204,7 @@ def main() -> None:
         model_kw, scene_kw = PRESETS[args.child_rss]
         data = scenes(scene_kw, args.batch, Path(args.real) if args.real else None)
         bench_train(ProIn(**model_kw), next(iter(DataLoader(data, batch_size=args.batch))), 2)
-        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+        print(peak_rss_mb())
         return
     rows = collect(args.threads, args.iters, args.batch, args.real, args.only, rss=args.device == "cpu",
                    mallopt=mallopt, device=args.device, amp=args.amp)
