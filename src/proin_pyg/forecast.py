@@ -16,12 +16,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import Tensor
 from torch_geometric.data import Batch
 
 from proin_pyg.data import InteractionGraph, build_av1_scene, build_av2_scene
 from proin_pyg.data.scene import ScenarioGraph
 from proin_pyg.io.json_writer import write_scenario_json
-from proin_pyg.module import ProInModule
+from proin_pyg.module import ProInModule, focal_forecasts
 
 
 def load_scenario(path: str | os.PathLike[str], map_dir: str | os.PathLike[str] | None,
@@ -40,13 +41,19 @@ def load_scenario(path: str | os.PathLike[str], map_dir: str | os.PathLike[str] 
 
 
 def forecast_scenario(module: ProInModule, scene: ScenarioGraph, transform: InteractionGraph
-                      ) -> tuple[dict[str, Any], Batch]:
-    """The focal forecast of one scene: ``{'scenario_id', 'city', 'track_id', 'traj' [K, F, 2] world,
-    'prob' [K]}`` and the batch it was computed on."""
+                      ) -> tuple[dict[str, Any], Batch, Tensor, Tensor]:
+    """The focal forecast of one scene.
+
+    Returns:
+        ``{'scenario_id', 'city', 'track_id', 'traj' [K, F, 2] city frame, 'prob' [K]}``, the
+        one-scene batch, and the focal forecast in the scene frame (traj [K, F, 2], prob [K]).
+    """
     batch = Batch.from_data_list([transform(scene)])
     with torch.no_grad():
-        out = module.predict_step(batch, 0)
-    return {key: value[0] for key, value in out.items()}, batch
+        traj, prob = module.predict_modes(batch)
+    out = focal_forecasts(batch, traj, prob)
+    focal = batch["agent"].is_focal
+    return {key: value[0] for key, value in out.items()}, batch, traj[focal][0], prob[focal][0]
 
 
 def main_forecast(argv: list[str] | None = None) -> int:
@@ -65,7 +72,7 @@ def main_forecast(argv: list[str] | None = None) -> int:
     several = len(args.scenario) > 1
     for path in args.scenario:
         scene = load_scenario(path, args.map_dir, net_args)
-        result, batch = forecast_scenario(module, scene, transform)
+        result, batch, scene_traj, scene_prob = forecast_scenario(module, scene, transform)
         traj, prob = result["traj"].numpy(), result["prob"].numpy()
         print(f"{result['scenario_id']}: focal {result['track_id']}, probabilities "
               + " ".join(f"{p:.2f}" for p in prob))
@@ -77,7 +84,5 @@ def main_forecast(argv: list[str] | None = None) -> int:
 
             png = Path(args.plot) / f"{result['scenario_id']}.png" if several else Path(args.plot)
             png.parent.mkdir(parents=True, exist_ok=True)
-            scene_traj, scene_prob = module.predict_modes(batch)
-            focal = batch["agent"].is_focal
-            plot_scene(batch.get_example(0), scene_traj[focal][0].detach(), scene_prob[focal][0].detach(), path=png)
+            plot_scene(batch.get_example(0), scene_traj, scene_prob, path=png)
     return 0

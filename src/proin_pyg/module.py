@@ -224,18 +224,29 @@ class ProInModule(LightningModule):
 
     def predict_step(self, batch: HeteroData, batch_idx: int) -> dict[str, Any]:
         """Focal-agent forecasts in the city frame: one entry per scene of the batch."""
-        traj, prob = self.predict_modes(batch)
-        traj, prob, _ = focal_predictions(batch, traj, prob)
-        world = to_world_batched(traj.double(), batch.origin.double(), batch.rotation.double())
-        focal = batch["agent"].is_focal.nonzero().flatten().tolist()
-        track_ids = [tid for ids in _as_lists(batch["agent"].track_id) for tid in ids]
-        return {
-            "scenario_id": scenario_names(batch),
-            "city": _as_list(batch.city),
-            "track_id": [track_ids[i] for i in focal],
-            "traj": world.detach().cpu(),
-            "prob": prob.detach().cpu(),
-        }
+        return focal_forecasts(batch, *self.predict_modes(batch))
+
+
+def focal_forecasts(batch: HeteroData, traj: Tensor, prob: Tensor) -> dict[str, Any]:
+    """The focal agents' forecasts of a batch in the city frame.
+
+    Args:
+        traj: [N, K, F, 2] scene-frame forecasts of all agents; prob: [N, K].
+    Returns:
+        ``scenario_id``, ``city``, ``track_id`` (lists of B), ``traj`` float64 [B, K, F, 2] city
+        frame, ``prob`` [B, K].
+    """
+    traj, prob, _ = focal_predictions(batch, traj, prob)
+    world = to_world_batched(traj.double(), batch.origin.double(), batch.rotation.double())
+    focal = batch["agent"].is_focal.nonzero().flatten().tolist()
+    track_ids = [tid for ids in _as_lists(batch["agent"].track_id) for tid in ids]
+    return {
+        "scenario_id": scenario_names(batch),
+        "city": _as_list(batch.city),
+        "track_id": [track_ids[i] for i in focal],
+        "traj": world.detach().cpu(),
+        "prob": prob.detach().cpu(),
+    }
 
 
 def _as_list(value: Any) -> list[Any]:
