@@ -7,8 +7,9 @@ predicts raw scenario files (AV1 CSV + maps, AV2 folder) with a checkpoint.
 """
 from __future__ import annotations
 
+import importlib
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 from lightning.pytorch import LightningDataModule, LightningModule
 from jsonargparse import ActionYesNo
@@ -33,32 +34,24 @@ class ProInCLI(LightningCLI):
         self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None)
 
 
-def _synth(argv: Sequence[str]) -> int:
-    from proin_pyg.data.synthetic.cli import main_synth
-
-    return int(main_synth(list(argv)) or 0)
-
-
-def _plot(argv: Sequence[str]) -> int:
-    from proin_pyg.plot_cli import main_plot
-
-    return int(main_plot(list(argv)) or 0)
+#: ``proin <tool>`` -> its entry point (module, function), imported only when used
+TOOLS: dict[str, tuple[str, str]] = {
+    "synth": ("proin_pyg.data.synthetic.cli", "main_synth"),
+    "plot": ("proin_pyg.plot_cli", "main_plot"),
+    "forecast": ("proin_pyg.forecast", "main_forecast"),
+}
 
 
-def _forecast(argv: Sequence[str]) -> int:
-    from proin_pyg.forecast import main_forecast
-
-    return int(main_forecast(list(argv)) or 0)
-
-
-TOOLS: dict[str, Callable[[Sequence[str]], int]] = {"synth": _synth, "plot": _plot, "forecast": _forecast}
+def run_tool(name: str, argv: Sequence[str]) -> int:
+    module, function = TOOLS[name]
+    return int(getattr(importlib.import_module(module), function)(list(argv)) or 0)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``proin`` and ``lightning`` console scripts."""
     args = list(sys.argv[1:] if argv is None else argv)
     if args and args[0] in TOOLS:
-        return TOOLS[args[0]](args[1:])
+        return run_tool(args[0], args[1:])
     from proin_pyg.memory import keep_freed_memory
 
     keep_freed_memory()  # batches allocate big tensors: reuse freed memory instead of re-faulting it
