@@ -41,7 +41,7 @@ def rows_for(data_rows: list[dict], model_rows: list[dict]) -> list[tuple[str, f
         ("AV1 loading, scenes/s per worker", d["av1"]["load_wall"], float("nan"), "higher", ">= 1000"),
         ("AV2 loading, scenes/s per worker", d["av2"]["load_wall"], float("nan"), "higher", ">= 1000"),
     ]
-    for name in ("AV1 full", "AV2 full", "AV1 one-stage"):
+    for name in ("AV1 full", "AV1 full, recompute", "AV2 full", "AV1 one-stage"):
         if name in m:
             r = m[name]
             ref = 5.96 if name.startswith("AV1") else float("nan")

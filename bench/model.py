@@ -36,6 +36,10 @@ PRESETS: dict[str, tuple[dict, dict]] = {
                       num_agent_types=10, m2a_layers=2),
                  dict(num_agents=40, num_lanes=500, hist=50, fut=60, lane_attr_dim=34,
                       dilations=(1, 2, 4, 8), num_agent_types=10)),
+    "AV1 full, recompute": (dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4],
+                                 checkpoint_stages=["a2l", "m2a_e", "a2a", "m2a_s", "m2a_m"]),
+                            dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4,
+                                 dilations=(1, 2, 4))),
     "AV1 one-stage": (dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4],
                            use_m2a_s=False, use_m2a_m=False),
                       dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4,
@@ -113,7 +117,7 @@ def bench_train(model: ProIn, batch: HeteroData, iters: int, amp: bool = False) 
     return batch.num_graphs / statistics.median(times), batch.num_graphs / min(times)
 
 
-@torch.no_grad()
+@torch.inference_mode()  # as `lightning predict` / `test` and `proin forecast` run the network
 def bench_infer(model: ProIn, data: list[HeteroData], batch: HeteroData, iters: int, amp: bool = False
                 ) -> tuple[float, float, float, float]:
     """(batch-1 p50 ms, batch-1 p90 ms, batch-1 best ms, batch-32 median ms)."""
@@ -142,7 +146,8 @@ def edge_summary(batch: HeteroData) -> str:
          for k, v in batch.edge_index_dict.items()}
     return (f"per scene: {batch['agent'].num_nodes / n:.0f} agents, {batch['lane'].num_nodes / n:.0f} "
             f"lanes, l2a {e.get('l2a', 0) / n:.0f}, a2a {e.get('a2a', 0) / n:.0f}, "
-            f"a2l {e.get('a2l', 0) / n:.0f}, l2m {e.get('l2m', 0) / n:.0f} edges")
+            f"a2l {e.get('a2l', 0) / n:.0f}, l2m {e.get('l2m', 6 * e.get('l2a', 0)) / n:.0f} edges"
+            f"{'' if 'l2m' in e else ' (built in the model)'}")
 
 
 def peak_rss_mb() -> float:
@@ -154,16 +159,16 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def train_peak_rss(name: str, batch_size: int, threads: int, real: str | None, mallopt: bool) -> float:
+def train_peak_rss(name: str, batch_size: int, threads: int, real: str | None, mallopt_mb: int) -> float:
     """Peak RSS (MB) of a fresh process that builds the batch and runs training steps."""
     cmd = [sys.executable, __file__, "--child-rss", name, "--batch", str(batch_size),
-           "--threads", str(threads)] + (["--real", real] if real else []) + ([] if mallopt else ["--no-mallopt"])
+           "--threads", str(threads), "--mallopt-mb", str(mallopt_mb)] + (["--real", real] if real else [])
     out = subprocess.run(cmd, check=True, capture_output=True, text=True)
     return float(out.stdout.strip().splitlines()[-1])
 
 
 def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | None = None,
-            only: str | None = None, rss: bool = True, mallopt: bool = True, device: str = "cpu",
+            only: str | None = None, rss: bool = True, mallopt_mb: int = 1024, device: str = "cpu",
             amp: bool = False) -> list[dict]:
     """One row per preset: training scenes/s, latencies, parameters and (optionally) peak RSS."""
     torch.set_num_threads(threads)
@@ -181,7 +186,8 @@ def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | 
         p50, p90, best, b32 = bench_infer(model, data, batch, iters, amp)
         rows.append(dict(name=name, train=train, train_best=train_best, p50=p50, p90=p90, best=best,
                          b32=b32, params=sum(p.numel() for p in model.parameters()),
-                         rss=train_peak_rss(name, batch_size, threads, real, mallopt) if rss else float("nan")))
+                         rss=train_peak_rss(name, batch_size, threads, real, mallopt_mb) if rss
+                         else float("nan")))
     return rows
 
 
@@ -193,12 +199,17 @@ def main() -> None:
     ap.add_argument("--real", nargs="?", const=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
                     default=None, help="use the real AV1 and AV2 samples in this folder")
     ap.add_argument("--only", default=None, help="run one preset (substring match)")
-    ap.add_argument("--no-mallopt", action="store_true", help="keep glibc's default mmap threshold")
+    ap.add_argument("--mallopt-mb", type=int, default=1024,
+                    help="glibc mmap threshold in MB as `proin fit` sets it (keep_freed_memory); 0 keeps "
+                         "glibc's default")
+    ap.add_argument("--no-mallopt", action="store_true", help="same as --mallopt-mb 0")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--amp", action="store_true", help="bfloat16 autocast")
     ap.add_argument("--child-rss", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    mallopt = False if args.no_mallopt else keep_freed_memory()
+    if args.no_mallopt:
+        args.mallopt_mb = 0
+    mallopt = args.mallopt_mb > 0 and keep_freed_memory(args.mallopt_mb << 20)
     if args.child_rss:
         torch.set_num_threads(args.threads)
         model_kw, scene_kw = PRESETS[args.child_rss]
@@ -207,10 +218,10 @@ def main() -> None:
         print(peak_rss_mb())
         return
     rows = collect(args.threads, args.iters, args.batch, args.real, args.only, rss=args.device == "cpu",
-                   mallopt=mallopt, device=args.device, amp=args.amp)
+                   mallopt_mb=args.mallopt_mb if mallopt else 0, device=args.device, amp=args.amp)
     print(f"\ntorch {torch.__version__}, {args.device}{' bf16 autocast' if args.amp else ''}, "
           f"{args.threads} threads, batch {args.batch}, "
-          f"mallopt {'on' if mallopt else 'off'}, {'real' if args.real else 'random'} scenes "
+          f"mmap threshold {f'{args.mallopt_mb} MB' if mallopt else 'glibc default'}, {'real' if args.real else 'random'} scenes "
           "(median; best iteration in brackets)")
     print(f"| preset | train scenes/s | train peak RSS MB | b1 p50 ms | b1 p90 ms | b{args.batch} ms | params |")
     print("|---|---|---|---|---|---|---|")

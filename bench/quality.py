@@ -60,6 +60,9 @@ def network(cfg: dict[str, Any], args: argparse.Namespace, **switches: bool) -> 
     init = dict(cfg["model"]["init_args"]["model"]["init_args"])
     if args.hidden:
         init["hidden"] = args.hidden
+    for item in args.model_arg:
+        name, _, value = item.partition("=")
+        init[name] = yaml.safe_load(value)
     return ProIn(**init, **switches)
 
 
@@ -89,6 +92,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--cache", type=Path, default=REPO / "data" / "bench")
     parser.add_argument("--variants", default="cv,one_stage,full")
+    parser.add_argument("--seeds", default="0", help="comma-separated; one training run per seed")
+    parser.add_argument("--model-arg", action="append", default=[], metavar="NAME=YAML",
+                        help="extra ProIn argument for both networks, e.g. zero_init_residual=true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = demo_config()
@@ -102,20 +108,30 @@ def main() -> None:
         lr = module_args["lr_schedule"][0][1]
         module_args["lr_schedule"] = [[0, lr], [max(epochs - 1, 1), lr / 10]]
     dm = datamodule(args, cfg)
+    seeds = [int(x) for x in args.seeds.split(",")]
     rows: list[tuple[str, dict[str, float], float]] = []
     for name in args.variants.split(","):
-        pl.seed_everything(0, verbose=False)
-        if name == "cv":
-            module = ProInModule(ConstantVelocity(future_steps=30), **module_args)
-            metrics, secs = evaluate(module, dm, 0, args)
-        else:
-            switches = dict(use_m2a_s=False, use_m2a_m=False) if name == "one_stage" else {}
-            module = ProInModule(network(cfg, args, **switches), **module_args)
-            metrics, secs = evaluate(module, dm, epochs, args)
-        rows.append((name, metrics, secs))
+        runs = []
+        for seed in [0] if name == "cv" else seeds:
+            pl.seed_everything(seed, verbose=False)
+            if name == "cv":
+                module = ProInModule(ConstantVelocity(future_steps=30), **module_args)
+                runs.append(evaluate(module, dm, 0, args))
+            else:
+                switches = dict(use_m2a_s=False, use_m2a_m=False) if name == "one_stage" else {}
+                module = ProInModule(network(cfg, args, **switches), **module_args)
+                runs.append(evaluate(module, dm, epochs, args))
+            label = name if len(runs) == 1 and (name == "cv" or len(seeds) == 1) else f"{name} s{seed}"
+            rows.append((label, *runs[-1]))
+            print(f"{label}: " + ", ".join(f"{c} {runs[-1][0].get(c, float('nan')):.3f}" for c in COLUMNS),
+                  flush=True)
+        if len(runs) > 1:
+            mean = {c: sum(r[0][c] for r in runs) / len(runs) for c in COLUMNS}
+            rows.append((f"{name} mean of {len(runs)}", mean, sum(r[1] for r in runs) / len(runs)))
     data = "real AV1 (argoverse1-3k val, 500)" if args.real else "generated AV1 (val split)"
+    extra = f", model args {' '.join(args.model_arg)}" if args.model_arg else ""
     print(f"\n{data}; {epochs} epochs, stage 2 from epoch {module_args.get('stage2_start_epoch')}, "
-          f"batch {args.batch_size}, {args.threads} threads")
+          f"batch {args.batch_size}, {args.threads} threads, seeds {args.seeds}{extra}")
     print("| method | " + " | ".join(COLUMNS) + " | train s |")
     print("|---" * (len(COLUMNS) + 2) + "|")
     for name, metrics, secs in rows:
@@ -124,9 +140,8 @@ def main() -> None:
     cv = {n: m for n, m, _ in rows}.get("cv")
     if cv:
         for name, metrics, _ in rows:
-            if name != "cv":
+            if name != "cv" and (len(seeds) == 1 or "mean" in name):
                 print(f"{name}: minFDE_6 / CV FDE = {metrics['minFDE_6'] / cv['minFDE_1']:.3f}")
-
 
 if __name__ == "__main__":
     main()

@@ -295,3 +295,120 @@ def test_av2_preset_runs():
     out = model(data, return_attention=True)
     assert out.traj.shape == (1, 5, 6, 60, 2)
     assert len(out.attention["m2a_e"]) == 2
+
+
+def test_repeat_targets_lists_every_edge_once_per_copy():
+    ei = torch.tensor([[4, 0, 2, 1, 3], [1, 0, 1, 2, 1]])  # target 3 has no edges
+    edges = EdgeSet(ei, 5, 4)
+    rep, base = edges.repeat_targets(2)
+    got = sorted(zip(rep.src.tolist(), rep.dst.tolist()))
+    want = sorted((j, i * 2 + c) for j, i in ei.t().tolist() for c in range(2))
+    assert got == want
+    assert bool((rep.dst[1:] >= rep.dst[:-1]).all()) and rep.num_dst == 8
+    torch.testing.assert_close(edges.src[base], rep.src)  # base points at the copied edge
+    assert torch.equal(edges.dst[base] * 2 <= rep.dst, torch.ones_like(rep.dst, dtype=torch.bool))
+    # group_first: one representative copy per base edge, and it is a copy of that edge
+    assert torch.equal(base[rep.group_first], torch.arange(edges.num_edges))
+
+
+def test_lane_mode_edges_built_in_model_match_materialised():
+    model = small_model(num_heads=2).train()
+    data = scene(n=5)
+    derived = data.clone()
+    del derived["lane", "to", "mode"]
+    outs, grads = [], []
+    for d in (data, derived):
+        model.zero_grad()
+        out = model(d, return_attention=True)
+        (out.traj.square().mean() + out.logits.square().mean()).backward()
+        outs.append(out)
+        grads.append([p.grad.clone() for p in model.parameters()])
+    torch.testing.assert_close(outs[1].traj, outs[0].traj, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(outs[1].logits, outs[0].logits, atol=1e-5, rtol=1e-5)
+    for a, b in zip(*grads):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
+    # attention: same weight for the same (lane, mode) pair
+    for (ei0, w0), (ei1, w1) in zip(outs[0].attention["m2a_m"], outs[1].attention["m2a_m"]):
+        key0 = ei0[0] * 10_000 + ei0[1]
+        key1 = ei1[0] * 10_000 + ei1[1]
+        torch.testing.assert_close(w1[torch.argsort(key1)], w0[torch.argsort(key0)],
+                                   atol=1e-5, rtol=1e-4)
+
+
+def test_zero_init_layer_starts_as_identity_and_learns():
+    torch.manual_seed(0)
+    conv = InteractionConv(8, 16, hidden=32, zero_init=True)
+    x_src, x_dst = torch.randn(6, 8), torch.randn(4, 16)
+    ei = torch.tensor([[0, 1, 2, 3, 4, 5], [0, 0, 1, 2, 3, 3]])
+    out = conv(x_src, x_dst, ei, torch.randn(6, 2))
+    torch.testing.assert_close(out, F.relu(x_dst))
+    conv.reset_parameters()
+    assert bool((conv.post_lin_norm.weight == 0).all())
+    out = conv(x_src, x_dst, ei, torch.randn(6, 2))
+    out.sum().backward()
+    assert conv.post_lin_norm.weight.grad.abs().sum() > 0  # the gate itself learns
+    model = ProIn(hidden=16, zero_init_residual=True)
+    assert all(bool((layer.post_lin_norm.weight == 0).all())
+               for block in (model.m2a_e, model.a2a, model.m2a_s, model.decoders[0].m2a_m)
+               for layer in block.layers)
+    assert bool((model.map_encoder.fusion.layers[0].post_lin_norm.weight == 1).all())
+
+
+def test_checkpointed_stages_give_the_same_gradients():
+    data = scene(n=5)
+    grads, outs = [], []
+    for stages in ((), ("a2l", "m2a_e", "a2a", "m2a_s", "m2a_m")):
+        model = small_model(checkpoint_stages=stages).train()
+        for module in model.modules():
+            if isinstance(module, InteractionConv):
+                module.chunk_edges = 16  # several ranges per stage on this small scene
+        out = model(data, return_attention=True)
+        (out.traj.square().mean() + out.logits.square().mean()).backward()
+        grads.append({n: p.grad for n, p in model.named_parameters()})
+        outs.append(out)
+        with torch.no_grad():
+            torch.testing.assert_close(model(data).traj, out.traj)
+    assert grads[0].keys() == grads[1].keys()
+    for name, g in grads[0].items():
+        torch.testing.assert_close(grads[1][name], g, atol=1e-6, rtol=1e-5, msg=name)
+    for stage, layers in outs[0].attention.items():
+        for (ei0, w0), (ei1, w1) in zip(layers, outs[1].attention[stage]):
+            assert torch.equal(ei0, ei1) and w0.size(0) > 16
+            torch.testing.assert_close(w1, w0)
+    with pytest.raises(ValueError, match="m2a_x"):
+        ProIn(checkpoint_stages=["m2a_x"])
+
+
+def test_edge_chunks_cover_every_edge_once():
+    ei = torch.stack([torch.randint(0, 9, (40,)), torch.randint(0, 12, (40,))])
+    edges = EdgeSet(ei, 9, 12)
+    parts = edges.chunks(7)
+    assert parts[0][0] == 0 and parts[-1][1] == 12 and len(parts) >= 4
+    got = []
+    for (t0, t1, part), nxt in zip(parts, parts[1:] + [(12, None, None)]):
+        assert t1 == nxt[0]
+        got += list(zip(part.src.tolist(), (part.dst + t0).tolist()))
+    assert got == list(zip(edges.src.tolist(), edges.dst.tolist()))
+
+
+def test_folded_weight_cache_follows_parameter_updates():
+    model = small_model().eval()
+    data = scene(n=4)
+    with torch.no_grad():
+        before = model(data).traj
+        again = model(data).traj  # served from the cache
+    assert torch.equal(before, again)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    out = model.train()(data)
+    (out.traj.square().mean() + out.logits.square().mean()).backward()
+    opt.step()  # in-place update: the cached products must be dropped
+    model.eval()
+    fresh = small_model().eval()
+    fresh.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        after = model(data).traj
+        want = fresh(data).traj
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, want)
+    with torch.inference_mode():
+        torch.testing.assert_close(model(data).traj, want)

@@ -354,3 +354,37 @@ def test_av2_folder_without_files(tmp_path: Path) -> None:
     (tmp_path / "scenario_x.parquet").write_bytes(b"")
     with pytest.raises(ScenarioError, match=f"{re.escape(str(tmp_path))}: .*log_map_archive"):
         scene.build_av2_scene(tmp_path)
+
+
+def test_scenario_graph_batches_like_heterodata(av1_root: Path) -> None:
+    """The fast ``__inc__`` gives the same batch as HeteroData's own, apart from mode.agent_index."""
+    from torch_geometric.data import HeteroData
+
+    from proin_pyg.data.transforms import InteractionGraph
+
+    files = sorted((av1_root / "forecasting_sample" / "data").glob("*.csv"))[:3]
+    graphs = [InteractionGraph(lane_mode_edges=True)(scene.build_av1_scene(f, av1_root / "map_files"))
+              for f in files]
+    plain = []
+    for g in graphs:
+        h = HeteroData()
+        for key, value in g.to_dict().items():
+            if isinstance(key, tuple) or key in g.node_types:
+                for name, v in value.items():
+                    h[key][name] = v
+            else:
+                h[key] = value
+        plain.append(h)
+    ours = next(iter(DataLoader(graphs, batch_size=3)))
+    ref = next(iter(DataLoader(plain, batch_size=3)))
+    assert set(ours.edge_types) == set(ref.edge_types) and len(ours.edge_types) > 5
+    for edge_type in ref.edge_types:
+        assert torch.equal(ours[edge_type].edge_index, ref[edge_type].edge_index), edge_type
+    for node_type in ("agent", "lane"):
+        for name, value in ref[node_type].items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(ours[node_type][name], value), (node_type, name)
+    counts = [g["agent"].num_nodes for g in graphs]
+    offsets = torch.tensor([0, counts[0], counts[0] + counts[1]]).repeat_interleave(
+        torch.tensor(counts) * 6)
+    assert torch.equal(ours["mode"].agent_index, ref["mode"].agent_index + offsets)

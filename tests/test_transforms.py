@@ -119,7 +119,10 @@ def test_agent_lane_edges() -> None:
 
 
 def test_mode_nodes() -> None:
-    out = AddModeNodes(num_modes=2)(AddLaneAgentEdges()(make_scene()))
+    plain = AddModeNodes(num_modes=2)(AddLaneAgentEdges()(make_scene()))
+    assert ("lane", "to", "mode") not in plain.edge_types  # ProIn builds them itself
+    assert plain["mode"].agent_index.tolist() == [0, 0, 1, 1, 2, 2]
+    out = AddModeNodes(num_modes=2, lane_mode_edges=True)(AddLaneAgentEdges()(make_scene()))
     mode = out["mode"]
     assert mode.num_nodes == 6
     assert mode.agent_index.tolist() == [0, 0, 1, 1, 2, 2]
@@ -130,14 +133,15 @@ def test_mode_nodes() -> None:
     attr = out["lane", "to", "agent"].edge_attr
     assert torch.equal(out["lane", "to", "mode"].edge_attr, attr.repeat_interleave(2, dim=0))
     with pytest.raises(KeyError):
-        AddModeNodes()(make_scene())
+        AddModeNodes(lane_mode_edges=True)(make_scene())
 
 
 def test_interaction_graph_composes() -> None:
     data = make_scene()
-    out = InteractionGraph(delta=6.0, horizon=25, a2a_radius=50.0, a2l_radius=7.0, num_modes=3)(data)
+    out = InteractionGraph(delta=6.0, horizon=25, a2a_radius=50.0, a2l_radius=7.0, num_modes=3,
+                           lane_mode_edges=True)(data)
     steps = [AddLaneAgentEdges(6.0, 25), AddAgentAgentEdges(50.0), AddAgentLaneEdges(7.0),
-             AddModeNodes(3)]
+             AddModeNodes(3, lane_mode_edges=True)]
     ref = data
     for step in steps:
         ref = step(ref)
@@ -244,7 +248,7 @@ def test_transforms_never_mutate_input() -> None:
 def test_mode_agent_index_batches() -> None:
     from torch_geometric.data import Batch
 
-    scenes = [InteractionGraph(num_modes=2)(make_scene()) for _ in range(2)]
+    scenes = [InteractionGraph(num_modes=2, lane_mode_edges=True)(make_scene()) for _ in range(2)]
     batch = Batch.from_data_list(scenes)
     assert batch["mode"].agent_index.tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
     assert int(batch["lane", "to", "mode"].edge_index[1].max()) == 11

@@ -49,7 +49,7 @@ def forecast_scenario(module: ProInModule, scene: ScenarioGraph, transform: Inte
         one-scene batch, and the focal forecast in the scene frame (traj [K, F, 2], prob [K]).
     """
     batch = Batch.from_data_list([transform(scene)])
-    with torch.no_grad():
+    with torch.inference_mode():
         traj, prob = module.predict_modes(batch)
     out = focal_forecasts(batch, traj, prob)
     focal = batch["agent"].is_focal

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 
@@ -14,8 +15,12 @@ def keep_freed_memory(threshold: int = 1 << 30) -> bool:
     scenes); glibc serves those with mmap by default and unmaps them on free, so each one is
     page-faulted in again on every use, which costs about as much as the operation itself.
     Raising the mmap threshold (and the trim threshold to twice it) keeps that memory reused; the
-    price is a higher resident set. Returns False, changing nothing, where ``mallopt`` is missing.
+    price is a higher resident set. Returns False, changing nothing, where ``mallopt`` is missing
+    or where glibc's own ``MALLOC_MMAP_THRESHOLD_`` environment variable is set (the user's choice;
+    ``MALLOC_MMAP_THRESHOLD_=131072`` restores glibc's default behaviour).
     """
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
     try:
         mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
     except (OSError, AttributeError):

@@ -19,6 +19,7 @@ from typing import Protocol, Sequence, Union
 import numpy as np
 import torch
 from torch_geometric.data import HeteroData
+from torch_geometric.data.storage import EdgeStorage
 
 from . import av1, av2
 from .errors import ScenarioError
@@ -35,11 +36,22 @@ MIN_HEADING_DISP = 0.01
 
 
 class ScenarioGraph(HeteroData):
-    """HeteroData whose ``data['mode'].agent_index`` is offset by the agent count when batched."""
+    """HeteroData whose ``data['mode'].agent_index`` is offset by the agent count when batched.
+
+    ``__inc__`` is also a faster equivalent of HeteroData's for the other keys (collation calls it
+    once per scene and attribute): 0 for keys without ``index``/``batch``, and the (source,
+    target) node counts for ``edge_index`` read from the node stores directly.
+    """
 
     def __inc__(self, key: str, value: object, store: object = None, *args, **kwargs) -> object:
-        if key == "agent_index" and getattr(store, "_key", None) == "mode":
-            return self["agent"].num_nodes
+        if "index" not in key and "batch" not in key:
+            return 0
+        store_key = getattr(store, "_key", None)
+        if key == "agent_index" and store_key == "mode":
+            return self._node_store_dict["agent"].num_nodes
+        if key == "edge_index" and isinstance(store, EdgeStorage):
+            nodes = self._node_store_dict
+            return torch.tensor([[nodes[store_key[0]].num_nodes], [nodes[store_key[-1]].num_nodes]])
         return super().__inc__(key, value, store, *args, **kwargs)
 
 

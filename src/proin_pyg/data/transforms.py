@@ -73,9 +73,10 @@ def _set_edges(data: HeteroData, edge_type: tuple[str, str, str], src: np.ndarra
     index[1] = dst
     attr = np.take(src_pos, src, axis=0)
     attr -= np.take(dst_pos, dst, axis=0)
-    store = data[edge_type]
-    store.edge_index = torch.from_numpy(index)
-    store.edge_attr = torch.from_numpy(attr.astype(np.float32, copy=False))
+    # the store's mapping directly: what ``store.edge_index = ...`` does for a tensor, minus the
+    # attribute dispatch (a tenth of the loading time)
+    data[edge_type]._mapping.update(edge_index=torch.from_numpy(index),
+                                    edge_attr=torch.from_numpy(attr.astype(np.float32, copy=False)))
 
 
 def _np(t: Tensor) -> np.ndarray:
@@ -128,15 +129,15 @@ def add_agent_lane_edges(data: HeteroData, radius: float) -> None:
     _set_edges(data, AGENT_TO_LANE, agent, lane, agent_pos, lane_pos)
 
 
-def add_mode_nodes(data: HeteroData, num_modes: int) -> None:
-    """In place: ``data['mode']`` (agent-major, node i·K + k) and ('lane', 'to', 'mode').
+def add_mode_nodes(data: HeteroData, num_modes: int, lane_mode_edges: bool = False) -> None:
+    """In place: ``data['mode']`` (agent-major, node i·K + k), optionally ('lane', 'to', 'mode').
 
-    Every lane→agent edge (j → i) is repeated for k = 0..K−1 as j → i·K + k (edge-major: the K
-    copies of an edge are consecutive), with the same ``edge_attr``; requires
-    ('lane', 'to', 'agent') (raises ``KeyError`` otherwise).
+    With ``lane_mode_edges`` every lane→agent edge (j → i) is repeated for k = 0..K−1 as
+    j → i·K + k (edge-major: the K copies of an edge are consecutive), with the same
+    ``edge_attr``; this requires ('lane', 'to', 'agent') (raises ``KeyError`` otherwise). ProIn does
+    not need them: without them it builds the same edges from the lane→agent edges, which keeps
+    batches K times smaller on that edge type.
     """
-    if LANE_TO_AGENT not in data.edge_types:
-        raise KeyError("AddModeNodes needs ('lane', 'to', 'agent') edges: apply AddLaneAgentEdges first")
     k = int(num_modes)
     n = data["agent"].num_nodes
     nodes = np.arange(n * k)
@@ -144,6 +145,11 @@ def add_mode_nodes(data: HeteroData, num_modes: int) -> None:
     mode.agent_index = torch.from_numpy(nodes // k)
     mode.mode_index = torch.from_numpy(nodes % k)
     mode.num_nodes = n * k
+    if not lane_mode_edges:
+        return
+    if LANE_TO_AGENT not in data.edge_types:
+        raise KeyError("lane_mode_edges needs ('lane', 'to', 'agent') edges: apply "
+                       "AddLaneAgentEdges first")
     l2a = data[LANE_TO_AGENT]
     index = _np(l2a.edge_index)
     out = np.empty((2, index.shape[1], k), dtype=np.int64)
@@ -168,12 +174,18 @@ def pin_num_nodes(data: HeteroData) -> None:
     """In place: set ``num_nodes`` of the agent and lane stores explicitly.
 
     PyG infers a store's node count by scanning its attributes, once per edge type and scene
-    during collation; an explicit ``num_nodes`` makes batching roughly a third faster.
+    during collation; an explicit ``num_nodes`` makes batching roughly a third faster. The count
+    comes from ``pos`` [n, 2] when present (every scenario graph has it).
     """
+    stores = data._node_store_dict
     for node_type in ("agent", "lane"):
-        store = data[node_type]
-        if "num_nodes" not in store:
-            store.num_nodes = store.num_nodes
+        store = stores.get(node_type)
+        if store is None:
+            continue
+        mapping = store._mapping
+        if "num_nodes" not in mapping:
+            pos = mapping.get("pos")
+            mapping["num_nodes"] = pos.shape[0] if isinstance(pos, Tensor) else store.num_nodes
 
 
 class AddLaneAgentEdges(BaseTransform):
@@ -224,42 +236,46 @@ class AddAgentLaneEdges(BaseTransform):
 
 
 class AddModeNodes(BaseTransform):
-    """``data['mode']`` with ``agent_index`` / ``mode_index`` [N·K] and ('lane', 'to', 'mode')."""
+    """``data['mode']`` with ``agent_index`` / ``mode_index`` [N·K]; with ``lane_mode_edges`` also
+    ('lane', 'to', 'mode'), K copies of each lane→agent edge (see :func:`add_mode_nodes`)."""
 
-    def __init__(self, num_modes: int = 6) -> None:
+    def __init__(self, num_modes: int = 6, lane_mode_edges: bool = False) -> None:
         self.num_modes = int(num_modes)
+        self.lane_mode_edges = bool(lane_mode_edges)
 
     def forward(self, data: HeteroData) -> HeteroData:
-        add_mode_nodes(data, self.num_modes)
+        add_mode_nodes(data, self.num_modes, self.lane_mode_edges)
         return data
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(num_modes={self.num_modes})"
+        return (f"{type(self).__name__}(num_modes={self.num_modes}, "
+                f"lane_mode_edges={self.lane_mode_edges})")
 
 
 class InteractionGraph(BaseTransform):
     """All interaction edges, in schema order: lane→agent, agent→agent, agent→lane, modes."""
 
     def __init__(self, delta: float = 6.0, horizon: int = 25, a2a_radius: float = 100.0,
-                 a2l_radius: float = 7.0, num_modes: int = 6) -> None:
+                 a2l_radius: float = 7.0, num_modes: int = 6, lane_mode_edges: bool = False) -> None:
         self.delta = float(delta)
         self.horizon = int(horizon)
         self.a2a_radius = float(a2a_radius)
         self.a2l_radius = float(a2l_radius)
         self.num_modes = int(num_modes)
+        self.lane_mode_edges = bool(lane_mode_edges)
 
     def forward(self, data: HeteroData) -> HeteroData:
         pin_num_nodes(data)
         add_lane_agent_edges(data, self.delta, self.horizon)
         add_agent_agent_edges(data, self.a2a_radius)
         add_agent_lane_edges(data, self.a2l_radius)
-        add_mode_nodes(data, self.num_modes)
+        add_mode_nodes(data, self.num_modes, self.lane_mode_edges)
         return data
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(delta={self.delta}, horizon={self.horizon}, "
                 f"a2a_radius={self.a2a_radius}, a2l_radius={self.a2l_radius}, "
-                f"num_modes={self.num_modes})")
+                f"num_modes={self.num_modes}, lane_mode_edges={self.lane_mode_edges})")
 
 
 def _swap_left_right(name: str) -> str:

@@ -13,16 +13,31 @@ After G (``post="lanegcn"``, the default, as LaneGCN's attention blocks):
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 from torch_geometric.nn import MessagePassing
 from torch_geometric.utils import softmax
 
 from .mlp import MLP, make_norm
 from .sparse import EdgeSet, spmm
+
+
+class _Folded(NamedTuple):
+    """Weight products of the folded G: phi2's blocks times W1 / phi1.lin2, phi3.lin1 and W3
+    times phi2.lin2 ([h, *] matrices and [h] biases)."""
+
+    dst: Tensor
+    src: Tensor
+    edge: Tensor
+    edge_bias: Tensor
+    logit: Tensor
+    logit_bias: Tensor
+    value: Tensor
+    value_bias: Tensor
 
 
 class InteractionConv(MessagePassing):
@@ -43,11 +58,22 @@ class InteractionConv(MessagePassing):
         post: ``"lanegcn"`` (Norm, ReLU, Linear, residual add of a_i, ReLU) or ``"none"``.
         norm: norm of the post block, ``"layer"``, ``"group"`` or ``"none"``.
         num_groups: groups for ``norm="group"``.
+        zero_init: start the post block's residual branch at zero (its last norm's scale, or the
+            Linear when ``norm="none"``), so that the layer begins as out = ReLU(a_i): a stage added
+            to a network starts as (nearly) the identity and learns what to add.
+        checkpoint: run the per-edge attention in target ranges of ``chunk_edges`` edges, each
+            checkpointed: only the per-node inputs are kept for the backward pass, where each
+            range's [E, hidden] activations are recomputed (less memory in training and
+            inference, one more forward of the edge work in training).
+        chunk_edges: edges per range with ``checkpoint``.
     """
 
     def __init__(self, src_channels: int, dst_channels: int, hidden: int = 128, edge_dim: int = 2,
-                 post: str = "lanegcn", norm: str = "layer", num_groups: int = 1) -> None:
+                 post: str = "lanegcn", norm: str = "layer", num_groups: int = 1,
+                 zero_init: bool = False, checkpoint: bool = False,
+                 chunk_edges: int = 32768) -> None:
         super().__init__(aggr="sum", node_dim=0)
+        self.checkpoint, self.chunk_edges = checkpoint, int(chunk_edges)
         if post not in ("lanegcn", "none"):
             raise ValueError(f"unknown post block {post!r} (use 'lanegcn' or 'none')")
         self.src_channels, self.dst_channels, self.hidden = src_channels, dst_channels, hidden
@@ -62,7 +88,16 @@ class InteractionConv(MessagePassing):
             self.post_norm = make_norm(norm, hidden, num_groups)
             self.post_lin = nn.Linear(hidden, dst_channels, bias=False)
             self.post_lin_norm = make_norm(norm, dst_channels, num_groups)
+        self.zero_init = zero_init
         self._alpha: Optional[Tensor] = None
+        self._fold_cache: Optional[tuple[tuple, _Folded]] = None
+        self._zero_residual()
+
+    def _zero_residual(self) -> None:
+        if not (self.zero_init and self.post == "lanegcn"):
+            return
+        last = self.post_lin_norm if hasattr(self.post_lin_norm, "weight") else self.post_lin
+        nn.init.zeros_(last.weight)
 
     def forward(self, x_src: Tensor, x_dst: Tensor, edge_index: Tensor, edge_attr: Tensor,
                 return_attention: bool = False, edges: Optional[EdgeSet] = None,
@@ -84,17 +119,14 @@ class InteractionConv(MessagePassing):
             the weights [E, hidden] (input edge order), which sum to 1 over the edges of each
             target, per channel.
         """
-        h = self.hidden
-        w = self.phi2.lin1.weight  # [h, 2h + S]
-        w_a, w_m = w[:, :h], w[:, h:h + self.src_channels]
-        # a_i W1 folded into phi2's a-block, computed in one GEMM together with a_i W2
-        both = F.linear(x_dst, torch.cat([w_a @ self.w1.weight, self.w2.weight], 0))  # [Nd, 2h]
-        dst_part, self_part = both[:, :h] + self.phi2.lin1.bias, both[:, h:]
-        src_part = F.linear(x_src, w_m)  # [Ns, h]
+        fw = self._folded()
+        dst_part = F.linear(x_dst, fw.dst, self.phi2.lin1.bias)  # [Nd, h]
+        self_part = F.linear(x_dst, self.w2.weight)
+        src_part = F.linear(x_src, fw.src)  # [Ns, h]
         if fast:
             if edges is None:
                 edges = EdgeSet(edge_index, x_src.size(0), x_dst.size(0))
-            out, alpha = self._fast(src_part, dst_part, edges.sort(edge_attr), edges,
+            out, alpha = self._fast(src_part, dst_part, edges.sort(edge_attr), edges, fw,
                                     return_attention)
         else:
             out = self.propagate(edge_index, x=(src_part, dst_part), edge_attr=edge_attr,
@@ -108,29 +140,86 @@ class InteractionConv(MessagePassing):
             return out, alpha
         return out
 
-    def _edge_part(self, edge_attr: Tensor) -> Tensor:
-        """phi1(Δd) times phi2's Δd block, with phi1's last Linear folded in: [E, h]."""
-        w_e = self.phi2.lin1.weight[:, self.hidden + self.src_channels:]
-        return F.linear(self.phi1.hidden(edge_attr), w_e @ self.phi1.lin2.weight,
-                        w_e @ self.phi1.lin2.bias)
+    def _folded(self) -> _Folded:
+        """The products of weights that the folded eq. 3/4 uses (see the class docstring).
 
-    def _logit_value(self, hid: Tensor) -> tuple[Tensor, Tensor]:
-        """From phi2's hidden activation [E, h]: (phi3(g), g W3) with g = phi2.lin2(hid) folded."""
+        Recomputed on every call while autograd records (training); otherwise cached until a
+        parameter changes (in place, e.g. an optimizer step, or by moving the module), which
+        saves batch-1 inference a dozen small matrix products per layer.
+        """
+        if torch.is_grad_enabled():
+            return self._fold()
+        params = list(self.parameters())
+        key = tuple((p.data_ptr(), p._version) for p in params)
+        if self._fold_cache is None or self._fold_cache[0] != key:
+            with torch.no_grad():
+                self._fold_cache = (key, self._fold())
+        return self._fold_cache[1]
+
+    def _fold(self) -> _Folded:
+        h, s = self.hidden, self.src_channels
+        w = self.phi2.lin1.weight  # [h, 2h + S]: a-block, m-block, Δd-block
+        w_e = w[:, h + s:]
         w_g, b_g = self.phi2.lin2.weight, self.phi2.lin2.bias
         l1 = self.phi3.lin1
-        z = F.linear(hid, l1.weight @ w_g, l1.weight @ b_g + l1.bias)
-        value = F.linear(hid, self.w3.weight @ w_g, self.w3.weight @ b_g)
+        return _Folded(
+            dst=w[:, :h] @ self.w1.weight, src=w[:, h:h + s],
+            edge=w_e @ self.phi1.lin2.weight, edge_bias=w_e @ self.phi1.lin2.bias,
+            logit=l1.weight @ w_g, logit_bias=l1.weight @ b_g + l1.bias,
+            value=self.w3.weight @ w_g, value_bias=self.w3.weight @ b_g)
+
+    def _edge_part(self, edge_attr: Tensor, fw: _Folded) -> Tensor:
+        """phi1(Δd) times phi2's Δd block, with phi1's last Linear folded in: [E, h]."""
+        return F.linear(self.phi1.hidden(edge_attr), fw.edge, fw.edge_bias)
+
+    def _logit_value(self, hid: Tensor, fw: _Folded) -> tuple[Tensor, Tensor]:
+        """From phi2's hidden activation [E, h]: (phi3(g), g W3) with g = phi2.lin2(hid) folded."""
+        z = F.linear(hid, fw.logit, fw.logit_bias)
+        value = F.linear(hid, fw.value, fw.value_bias)
         return self.phi3.lin2(F.relu_(self.phi3.norm(z))), value
 
-    def _fast(self, src_part: Tensor, dst_part: Tensor, attr: Tensor, edges: EdgeSet,
+    def _fast(self, src_part: Tensor, dst_part: Tensor, attr: Tensor, edges: EdgeSet, fw: _Folded,
               return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
         """Aggregate on target-sorted edges: Σ_j e_ij v_ij / Σ_j e_ij with e = exp(logit - max_i)."""
         if edges.group_op is not None:  # edges with equal Δd share phi1: compute once per group
-            edge_part = spmm(edges.group_op, self._edge_part(attr.index_select(0, edges.group_first)))
+            edge_part = self._edge_part(attr.index_select(0, edges.group_first), fw)
         else:
-            edge_part = self._edge_part(attr)
+            edge_part = self._edge_part(attr, fw)
+        if self.checkpoint and edges.num_edges > self.chunk_edges:
+            return self._chunked(src_part, dst_part, edge_part, edges, fw, return_attention)
+        return self._attend(src_part, dst_part, edge_part, edges, fw, return_attention)
+
+    def _chunked(self, src_part: Tensor, dst_part: Tensor, edge_part: Tensor, edges: EdgeSet,
+                 fw: _Folded, return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
+        """:meth:`_attend` over target ranges of ``chunk_edges`` edges, each checkpointed: only
+        the per-node inputs are kept for backward, and at most one range's [E, hidden]
+        activations exist at a time, in the forward and in the backward pass."""
+        chunks = edges.chunks(self.chunk_edges)
+        # split, not sliced: the backward of a split is one concatenation, not a zero-filled
+        # full-size gradient per slice
+        dst_parts = dst_part.split([t1 - t0 for t0, t1, _ in chunks])
+        if edges.group_op is None:
+            edge_parts = edge_part.split([part.num_edges for _, _, part in chunks])
+        else:
+            edge_parts = [edge_part] * len(chunks)
+        outs, alphas = [], []
+        for (t0, t1, part), dst_chunk, edge_chunk in zip(chunks, dst_parts, edge_parts):
+            args = (src_part, dst_chunk, edge_chunk, part, fw, return_attention)
+            if torch.is_grad_enabled():
+                out, alpha = checkpoint(self._attend, *args, use_reentrant=False)
+            else:
+                out, alpha = self._attend(*args)
+            outs.append(out)
+            alphas.append(alpha)
+        alpha = edges.unsort(torch.cat(alphas)) if return_attention else None
+        return torch.cat(outs), alpha
+
+    def _attend(self, src_part: Tensor, dst_part: Tensor, edge_part: Tensor, edges: EdgeSet,
+                fw: _Folded, return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
+        if edges.group_op is not None:
+            edge_part = spmm(edges.group_op, edge_part)
         pre = edges.gather_dst(dst_part).add_(edges.gather_src(src_part)).add_(edge_part)
-        logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)))
+        logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)), fw)
         # Any per-(target, channel) shift leaves the softmax (and its gradient) unchanged. Shift by
         # the per-channel max over all edges (one cheap pass); only if some target's logits lie so
         # far below it that its sum of exps drops under 1e-20, redo with the exact per-target max.
@@ -150,8 +239,9 @@ class InteractionConv(MessagePassing):
     def message(self, x_j: Tensor, x_i: Tensor, edge_attr: Tensor, index: Tensor,
                 ptr: Optional[Tensor], size_i: Optional[int]) -> Tensor:
         """Reference path (``fast=False``): [E, h] messages alpha ⊙ (g W3)."""
-        pre = x_i + x_j + self._edge_part(edge_attr)
-        logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)))
+        fw = self._folded()
+        pre = x_i + x_j + self._edge_part(edge_attr, fw)
+        logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)), fw)
         alpha = softmax(logit, index, ptr, size_i)
         self._alpha = alpha
         return alpha * value
@@ -161,6 +251,7 @@ class InteractionConv(MessagePassing):
         for m in self.modules():
             if m is not self and hasattr(m, "reset_parameters"):
                 m.reset_parameters()
+        self._zero_residual()
 
 
 class InteractionBlock(nn.Module):
@@ -171,12 +262,15 @@ class InteractionBlock(nn.Module):
     """
 
     def __init__(self, num_layers: int, src_channels: int, dst_channels: int, hidden: int = 128,
-                 edge_dim: int = 2, norm: str = "layer", num_groups: int = 1) -> None:
+                 edge_dim: int = 2, norm: str = "layer", num_groups: int = 1,
+                 zero_init: bool = False, checkpoint: bool = False,
+                 chunk_edges: int = 32768) -> None:
         super().__init__()
         if num_layers < 1:
             raise ValueError("num_layers must be >= 1")
         self.layers = nn.ModuleList(
-            InteractionConv(src_channels, dst_channels, hidden, edge_dim, "lanegcn", norm, num_groups)
+            InteractionConv(src_channels, dst_channels, hidden, edge_dim, "lanegcn", norm, num_groups,
+                            zero_init, checkpoint, chunk_edges)
             for _ in range(num_layers))
 
     def forward(self, x_src: Tensor, x_dst: Tensor, edge_index: Tensor, edge_attr: Tensor,

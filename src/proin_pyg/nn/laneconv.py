@@ -3,8 +3,9 @@
     y   = W_self x + Σ_r W_r (Σ_{j: (j -> i) ∈ E_r} x_j)
     out = ReLU(x + Norm(Linear(ReLU(Norm(y)))))
 
-All relations are aggregated in one scatter (target index i*R + r) and multiplied by one Linear over
-the concatenation [x, agg_1, ..., agg_R], which equals the sum of the per-relation products.
+The fast path applies every W_r first, as one GEMM x [W_1 ... W_R]^T -> [L, R*C], and then sums
+the rows W_r x_j over all relations' edges with one sparse product: only x is kept for the
+backward pass, not the R aggregated copies [L, R*C] that Linear-after-sum would save.
 """
 from __future__ import annotations
 
@@ -80,16 +81,18 @@ class LaneConv(MessagePassing):
         Returns:
             [L, C].
         """
-        num_lanes, r_count = x.size(0), self.num_relations
+        num_lanes, r_count, c = x.size(0), self.num_relations, self.channels
+        w = self.lin.weight  # [C, (R+1) C]: W_self, then W_1 ... W_R
         if fast:
             if adjacency is None:
                 adjacency = LaneAdjacency(stacked_index, num_lanes, r_count)
-            agg = adjacency.aggregate(x)
+            # [W_1; ...; W_R] x in one GEMM: [L, R*C], row-major (lane, relation) blocks
+            w_rel = w[:, c:].reshape(c, r_count, c).transpose(0, 1).reshape(r_count * c, c)
+            xw = F.linear(x, w_rel).view(num_lanes * r_count, c)
+            y = F.linear(x, w[:, :c]) + adjacency.propagate(xw)
         else:
             agg = self.propagate(stacked_index, x=(x, None), size=(num_lanes, num_lanes * r_count))
-        w = self.lin.weight  # [C, (R+1) C]: W_self then W_r; two GEMMs avoid materialising the concat
-        y = F.linear(x, w[:, :self.channels]) + F.linear(
-            agg.view(num_lanes, r_count * self.channels), w[:, self.channels:])
+            y = F.linear(x, w[:, :c]) + F.linear(agg.view(num_lanes, r_count * c), w[:, c:])
         y = self.norm2(self.lin2(F.relu(self.norm1(y))))
         return F.relu(y + x)
 

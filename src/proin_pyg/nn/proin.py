@@ -14,6 +14,7 @@ from .laneconv import lane_relations, stack_relations
 from .sparse import EdgeSet
 
 AttentionDict = dict[str, list[tuple[Tensor, Tensor]]]
+STAGES = ("a2l", "m2a_e", "a2a", "m2a_s", "m2a_m")  #: the interaction stages, in network order
 
 
 class ProInOutput(NamedTuple):
@@ -76,6 +77,13 @@ class ProIn(nn.Module):
         num_heads: decoders in the self-ensemble (H).
         return_attention: put the attention weights into the output by default.
         type_dim: size of the agent type embedding.
+        zero_init_residual: start the residual branch of every layer of M2A_e, A2A, M2A_s and
+            M2A_m at zero (see :class:`~proin_pyg.nn.interaction.InteractionConv`), so each stage
+            begins as the identity (not in the paper; docs/choices.md).
+        checkpoint_stages: interaction stages (``a2l``, ``m2a_e``, ``a2a``, ``m2a_s``, ``m2a_m``)
+            whose per-edge activations are recomputed in the backward pass instead of kept
+            (activation checkpointing; same values and gradients, less memory, more compute).
+        chunk_edges: edges per checkpointed range of those stages (smaller: less memory).
     """
 
     def __init__(self, hist_steps: int = 20, future_steps: int = 30, num_modes: int = 6,
@@ -83,7 +91,9 @@ class ProIn(nn.Module):
                  dilations: Sequence[int] = (1, 2, 4), m2a_layers: int = 1, a2a_layers: int = 1,
                  a2m_layers: int = 1, laneconv_layers: int = 3, use_m2a_e: bool = True,
                  use_a2a: bool = True, use_m2a_s: bool = True, use_m2a_m: bool = True,
-                 num_heads: int = 1, return_attention: bool = False, type_dim: int = 16) -> None:
+                 num_heads: int = 1, return_attention: bool = False, type_dim: int = 16,
+                 zero_init_residual: bool = False, checkpoint_stages: Sequence[str] = (),
+                 chunk_edges: int = 32768) -> None:
         super().__init__()
         #: the constructor arguments, stored in checkpoints so a network can be rebuilt from one
         self.init_args: dict[str, Any] = dict(
@@ -91,19 +101,30 @@ class ProIn(nn.Module):
             lane_attr_dim=lane_attr_dim, num_agent_types=num_agent_types, dilations=list(dilations),
             m2a_layers=m2a_layers, a2a_layers=a2a_layers, a2m_layers=a2m_layers,
             laneconv_layers=laneconv_layers, use_m2a_e=use_m2a_e, use_a2a=use_a2a, use_m2a_s=use_m2a_s,
-            use_m2a_m=use_m2a_m, num_heads=num_heads, return_attention=return_attention, type_dim=type_dim)
+            use_m2a_m=use_m2a_m, num_heads=num_heads, return_attention=return_attention, type_dim=type_dim,
+            zero_init_residual=zero_init_residual, checkpoint_stages=list(checkpoint_stages),
+            chunk_edges=chunk_edges)
+        unknown = set(checkpoint_stages) - set(STAGES)
+        if unknown:
+            raise ValueError(f"unknown checkpoint_stages {sorted(unknown)}; choose from {STAGES}")
+        ckpt = {name: name in checkpoint_stages for name in STAGES}
         self.num_modes, self.future_steps, self.num_heads = num_modes, future_steps, num_heads
         self.num_agent_types = num_agent_types
         self.return_attention = return_attention
         self.relations = lane_relations(list(dilations))
         self.agent_encoder = AgentEncoder(hist_steps, hidden, num_agent_types, type_dim)
         self.map_encoder = MapEncoder(hidden, lane_attr_dim, len(self.relations), hidden,
-                                      laneconv_layers, a2m_layers)
-        self.m2a_e = InteractionBlock(m2a_layers, hidden, hidden, hidden) if use_m2a_e else None
-        self.a2a = InteractionBlock(a2a_layers, hidden, hidden, hidden) if use_a2a else None
-        self.m2a_s = InteractionBlock(m2a_layers, hidden, hidden, hidden) if use_m2a_s else None
+                                      laneconv_layers, a2m_layers, ckpt["a2l"], chunk_edges)
+
+        def stage(name: str, layers: int) -> InteractionBlock:
+            return InteractionBlock(layers, hidden, hidden, hidden, zero_init=zero_init_residual,
+                                    checkpoint=ckpt[name], chunk_edges=chunk_edges)
+        self.m2a_e = stage("m2a_e", m2a_layers) if use_m2a_e else None
+        self.a2a = stage("a2a", a2a_layers) if use_a2a else None
+        self.m2a_s = stage("m2a_s", m2a_layers) if use_m2a_s else None
         self.decoders = nn.ModuleList(
-            Decoder(hidden, num_modes, future_steps, m2a_layers if use_m2a_m else 0)
+            Decoder(hidden, num_modes, future_steps, m2a_layers if use_m2a_m else 0,
+                    zero_init_residual, ckpt["m2a_m"], chunk_edges)
             for _ in range(num_heads))
 
     def forward(self, data: HeteroData, return_attention: Optional[bool] = None) -> ProInOutput:
@@ -120,7 +141,6 @@ class ProIn(nn.Module):
         num_agents, k = agent.num_nodes, self.num_modes
         apos, lpos = agent.pos, lane.pos
         # mode i*K + k belongs to agent i (agent-major); do not trust batched mode.agent_index
-        mode_pos = apos.repeat_interleave(k, 0)
         if "mode" in data.node_types and data["mode"].num_nodes not in (None, num_agents * k):
             raise ValueError(f"{data['mode'].num_nodes} mode nodes, expected {num_agents} x {k}")
 
@@ -154,11 +174,15 @@ class ProIn(nn.Module):
             a, w = self.m2a_s(m, a, *l2a, want_att, l2a_edges)
             record("m2a_s", l2a[0], w)
 
-        l2m = _edges(data, ("lane", "to", "mode"), lpos, mode_pos)
-        l2m_edges = EdgeSet(l2m[0], num_lanes, num_agents * k)  # shared by all decoders
-        if self.decoders[0].m2a_m is not None:
-            # lane->mode edges repeat lane->agent edges (same Δd): phi1 once per (lane, agent)
-            l2m_edges.share_edge_features(l2m_edges.src * num_agents + l2m_edges.dst // k)
+        if ("lane", "to", "mode") in data.edge_types:  # materialised by AddModeNodes(lane_mode_edges=True)
+            l2m = _edges(data, ("lane", "to", "mode"), lpos, apos.repeat_interleave(k, 0))
+            l2m_edges = EdgeSet(l2m[0], num_lanes, num_agents * k)  # shared by all decoders
+            if self.decoders[0].m2a_m is not None:
+                # lane->mode edges repeat lane->agent edges (same Δd): phi1 once per (lane, agent)
+                l2m_edges.share_edge_features(l2m_edges.src * num_agents + l2m_edges.dst // k)
+        else:  # the K copies of every lane->agent edge, built here, already sorted by mode
+            l2m_edges, base = l2a_edges.repeat_targets(k)
+            l2m = (torch.stack([l2m_edges.src, l2m_edges.dst]), l2a_edges.sort(l2a[1])[base])
         trajs, logits = [], []
         for h, dec in enumerate(self.decoders):
             traj, logit, w = dec(a, apos, m, *l2m, want_att, l2m_edges)

@@ -128,6 +128,7 @@ class EdgeSet:
 
         self.group_op: Optional[SparseOp] = None
         self.group_first: Optional[Tensor] = None
+        self._chunks: dict[int, list[tuple[int, int, "EdgeSet"]]] = {}
 
     def share_edge_features(self, key: Tensor) -> None:
         """Declare that sorted edges with equal ``key`` [E] have equal edge features.
@@ -141,6 +142,57 @@ class EdgeSet:
         self.group_op = SparseOp(eid, inverse, (e, uniq.numel()), gather_index=inverse)
         self.group_first = torch.full((uniq.numel(),), e, device=key.device).scatter_reduce_(
             0, inverse, eid, "amin")
+
+    def repeat_targets(self, k: int) -> tuple["EdgeSet", Tensor]:
+        """The edges of every target i repeated for its ``k`` copies i·k + c (c = 0..k−1).
+
+        Builds e.g. the lane->mode edges of K modes per agent from the lane->agent edges without
+        sorting: target-major, so already sorted. Edge features are declared shared between the
+        ``k`` copies of an edge (:meth:`share_edge_features`).
+
+        Returns:
+            (edges over ``num_dst * k`` targets, base [E·k] index of each new sorted edge into
+            this set's sorted edges: new attr = sorted attr[base]).
+        """
+        counts = self.ptr[1:] - self.ptr[:-1]  # [Nd]
+        dst = torch.arange(self.num_dst * k, device=self.ptr.device).repeat_interleave(
+            counts.repeat_interleave(k), output_size=self.num_edges * k)
+        new_ptr = _crow(dst, self.num_dst * k)
+        base = self.ptr[dst // k] + torch.arange(dst.numel(), device=dst.device) - new_ptr[dst]
+        out = EdgeSet(torch.stack([self.src[base], dst]), self.num_src, self.num_dst * k)
+        out.group_op = SparseOp(torch.arange(dst.numel(), device=dst.device), base,
+                                (dst.numel(), self.num_edges), gather_index=base)
+        # the first copy of sorted base edge b is the one of mode c = 0
+        first = torch.empty(self.num_edges, dtype=torch.long, device=dst.device)
+        first[base.flip(0)] = torch.arange(dst.numel() - 1, -1, -1, device=dst.device)
+        out.group_first = first
+        return out, base
+
+    def chunks(self, max_edges: int) -> list[tuple[int, int, "EdgeSet"]]:
+        """Split into consecutive target ranges of about ``max_edges`` edges each (cached).
+
+        Returns:
+            (t0, t1, part) per range: ``part`` holds the sorted edges of targets t0..t1-1, with
+            targets renumbered from 0 and sources unchanged; its edge features are shared through
+            this set's groups, if any (``part.group_op`` maps its edges to the same group rows).
+        """
+        if max_edges not in self._chunks:
+            e, nd = self.num_edges, self.num_dst
+            cuts = torch.searchsorted(self.ptr, torch.arange(max_edges, e, max_edges,
+                                                             device=self.ptr.device))
+            bounds = [0] + sorted(set(int(c) for c in cuts.tolist()) - {0, nd}) + [nd]
+            parts = []
+            for t0, t1 in zip(bounds[:-1], bounds[1:]):
+                e0, e1 = int(self.ptr[t0]), int(self.ptr[t1])
+                part = EdgeSet(torch.stack([self.src[e0:e1], self.dst[e0:e1] - t0]), self.num_src,
+                               t1 - t0)
+                if self.group_op is not None:
+                    index = self.group_op.gather_index[e0:e1]
+                    part.group_op = SparseOp(torch.arange(e1 - e0, device=index.device), index,
+                                             (e1 - e0, self.group_op.shape[1]), gather_index=index)
+                parts.append((t0, t1, part))
+            self._chunks[max_edges] = parts
+        return self._chunks[max_edges]
 
     @property
     def num_edges(self) -> int:
@@ -178,11 +230,18 @@ class EdgeSet:
 
 
 class LaneAdjacency:
-    """The stacked lane relations as one sparse operator [L*R, L] (see LaneConv)."""
+    """The stacked lane relations as one sparse operator (see LaneConv).
+
+    ``stacked_index`` rows: source lane j, ``target * R + r``. The operator sums, for every target
+    lane i, the rows ``j * R + r`` of a per-(lane, relation) feature table [L*R, C] over its
+    relation-r sources j: ``(A z)_i = Σ_r Σ_{j ∈ N_r(i)} z_{j·R + r}``.
+    """
 
     def __init__(self, stacked_index: Tensor, num_lanes: int, num_relations: int) -> None:
-        self.op = SparseOp(stacked_index[1], stacked_index[0], (num_lanes * num_relations, num_lanes))
+        r = num_relations
+        target, rel = stacked_index[1] // r, stacked_index[1] % r
+        self.op = SparseOp(target, stacked_index[0] * r + rel, (num_lanes, num_lanes * r))
 
-    def aggregate(self, x: Tensor) -> Tensor:
-        """[L, C] -> [L*R, C] sums of source features per (target, relation)."""
-        return spmm(self.op, x)
+    def propagate(self, z: Tensor) -> Tensor:
+        """[L*R, C] per-(source lane, relation) features -> [L, C] sums per target lane."""
+        return spmm(self.op, z)
