@@ -26,24 +26,20 @@ from graphs import random_scene  # noqa: E402
 
 from proin_pyg.memory import keep_freed_memory  # noqa: E402
 from proin_pyg.nn import ProIn  # noqa: E402
+from proin_pyg.nn.proin import STAGES  # noqa: E402
+
+AV1_NET = dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4])
+AV1_SCENE = dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4, dilations=(1, 2, 4))
 
 PRESETS: dict[str, tuple[dict, dict]] = {
     # name: (ProIn kwargs, random_scene kwargs)
-    "AV1 full": (dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4]),
-                 dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4,
-                      dilations=(1, 2, 4))),
+    "AV1 full": (AV1_NET, AV1_SCENE),
     "AV2 full": (dict(hist_steps=50, future_steps=60, lane_attr_dim=34, dilations=[1, 2, 4, 8],
                       num_agent_types=10, m2a_layers=2),
                  dict(num_agents=40, num_lanes=500, hist=50, fut=60, lane_attr_dim=34,
                       dilations=(1, 2, 4, 8), num_agent_types=10)),
-    "AV1 full, recompute": (dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4],
-                                 checkpoint_stages=["a2l", "m2a_e", "a2a", "m2a_s", "m2a_m"]),
-                            dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4,
-                                 dilations=(1, 2, 4))),
-    "AV1 one-stage": (dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4],
-                           use_m2a_s=False, use_m2a_m=False),
-                      dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4,
-                           dilations=(1, 2, 4))),
+    "AV1 full, recompute": ({**AV1_NET, "checkpoint_stages": list(STAGES)}, AV1_SCENE),
+    "AV1 one-stage": ({**AV1_NET, "use_m2a_s": False, "use_m2a_m": False}, AV1_SCENE),
 }
 
 
