@@ -38,10 +38,17 @@ def rows_for(data_rows: list[dict], model_rows: list[dict]) -> list[tuple[str, f
         ("AV2 processing, scenes/s per process (1 worker, steady)", d["av2"]["steady1"], 27.2, "higher", ">= 5x"),
         ("AV2 processing, scenes/s per process (2 workers, steady)", d["av2"]["steady2"], 27.2, "higher", ">= 5x"),
         ("AV2 bytes per processed scene, KB", d["av2"]["bytes_mean"] / 1e3, 192.0, "lower", "<= 50 KB"),
-        ("AV1 loading, scenes/s per worker", d["av1"]["load_wall"], float("nan"), "higher", ">= 1000"),
-        ("AV2 loading, scenes/s per worker", d["av2"]["load_wall"], float("nan"), "higher", ">= 1000"),
+        ("AV1 loading, scenes/s per worker (best of 5 passes)", d["av1"]["load_best"], float("nan"),
+         "higher", ">= 1000"),
+        ("AV1 loading, scenes/s per worker (median of 5 passes)", d["av1"]["load_median"], float("nan"),
+         "higher", ">= 1000"),
+        ("AV2 loading, scenes/s per worker (best of 5 passes)", d["av2"]["load_best"], float("nan"),
+         "higher", ">= 1000"),
+        ("AV2 loading, scenes/s per worker (median of 5 passes)", d["av2"]["load_median"], float("nan"),
+         "higher", ">= 1000"),
     ]
-    for name in ("AV1 full", "AV1 full, recompute", "AV2 full", "AV1 one-stage"):
+    for name in ("AV1 full", "AV1 full, recompute", "AV1 full, lean", "AV1 full, bf16", "AV1 full, bf16 lean",
+                 "AV2 full", "AV1 one-stage"):
         if name in m:
             r = m[name]
             ref = 5.96 if name.startswith("AV1") else float("nan")
@@ -63,7 +70,7 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=5, help="timed iterations (network)")
     args = parser.parse_args()
     model_bench.keep_freed_memory()
-    data_rows = data_bench.collect(SHARED, args.repeat, epochs=2)
+    data_rows = data_bench.collect(SHARED, args.repeat, epochs=5)
     model_rows = model_bench.collect(threads=2, iters=args.iters, batch_size=32, real=str(SHARED))
     print("\n| figure | proin_pyg | reference | ratio | target |")
     print("|---|---|---|---|---|")

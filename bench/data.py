@@ -3,12 +3,12 @@
 Prints one table: for AV1 (the 17 sequences of forecasting_sample + train, with the map files
 there) and AV2 (the 22 train + val scenarios), processing rate per process with 1 and 2 worker
 processes, peak RSS per worker, bytes per processed scene, and the processed-scene loading rate
-through ``torch_geometric.loader.DataLoader`` (load + InteractionGraph + collation, batch 32,
+through the DataLoader of ScenarioDataModule (load + InteractionGraph + collate_scenes, batch 32,
 in-process = one worker). The scene sets are repeated (``--repeat``) for stable timings.
 
 Processing columns: ``e2e`` = scenes / wall / workers (pool start and map parsing included);
-``steady`` = 1 / median per-scene time (build + save, once the map is cached). Loading: ``wall``
-and ``cpu`` (process CPU time; robust to other jobs on the machine) scenes/s.
+``steady`` = 1 / median per-scene time (build + save, once the map is cached). Loading: the best
+and the median of ``--epochs`` passes, scenes/s.
 
 Usage: python bench/data.py [--repeat 20] [--data ../shared/data]
 """
@@ -82,11 +82,15 @@ def run_processing(kind: str, root: Path, workers: int, map_dir: Path | None) ->
 
 
 def loading_rate(kind: str, root: Path, map_dir: Path | None, epochs: int) -> tuple[float, float]:
-    """(wall, cpu) scenes/s of DataLoader iteration with InteractionGraph, batch 32, 0 workers."""
-    import torch
-    from torch_geometric.loader import DataLoader
+    """(best, median) over ``epochs`` passes of the scenes/s of DataLoader iteration with
+    InteractionGraph and collate_scenes (as ScenarioDataModule), batch 32, 0 workers.
 
-    from proin_pyg.data import Argoverse1Dataset, Argoverse2Dataset, InteractionGraph
+    The best pass is the rate the code allows (timeit's rule: interference from other work on the
+    machine only ever slows a pass down); the median shows the spread."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from proin_pyg.data import Argoverse1Dataset, Argoverse2Dataset, InteractionGraph, collate_scenes
     from proin_pyg.data.datamodule import keep_freed_memory
 
     torch.set_num_threads(1)  # as in a DataLoader worker ...
@@ -95,20 +99,22 @@ def loading_rate(kind: str, root: Path, map_dir: Path | None, epochs: int) -> tu
         ds = Argoverse1Dataset(root, "train", map_dir=map_dir, transform=InteractionGraph(), log=False)
     else:
         ds = Argoverse2Dataset(root, "train", transform=InteractionGraph(), log=False)
-    loader = DataLoader(ds, batch_size=32, shuffle=True, num_workers=0)
+    loader = DataLoader(ds, batch_size=32, shuffle=True, num_workers=0, collate_fn=collate_scenes)
     for _ in loader:  # warm-up (page cache, allocator)
         pass
-    n, start, cpu = 0, time.perf_counter(), time.process_time()
+    rates = []
     for _ in range(epochs):
+        n, start = 0, time.perf_counter()
         for batch in loader:
             n += batch.num_graphs
-    return n / (time.perf_counter() - start), n / (time.process_time() - cpu)
+        rates.append(n / (time.perf_counter() - start))
+    return max(rates), statistics.median(rates)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     parser.add_argument("--repeat", type=int, default=20, help="copies of each scene set")
-    parser.add_argument("--epochs", type=int, default=3, help="loading passes over the set")
+    parser.add_argument("--epochs", type=int, default=5, help="loading passes over the set")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -134,21 +140,21 @@ def collect(data: Path, repeat: int, epochs: int) -> list[dict]:
                 row[f"steady{workers}"] = 1.0 / stats["median"]
                 row[f"rss{workers}"] = stats["rss_mb"]
                 row.update(n=stats["n"], bytes_mean=stats["bytes_mean"], bytes_max=stats["bytes_max"])
-            row["load_wall"], row["load_cpu"] = loading_rate(kind, root, map_dir, epochs)
+            row["load_best"], row["load_median"] = loading_rate(kind, root, map_dir, epochs)
             rows.append(row)
     return rows
 
 
 def print_table(rows: list[dict]) -> None:
     head = ("data  scenes | proc/s per process: 1 worker e2e/steady | 2 workers e2e/steady | "
-            "peak RSS/worker MB (1w, 2w) | bytes/scene mean (max) | load scenes/s/worker wall (cpu)")
+            "peak RSS/worker MB (1w, 2w) | bytes/scene mean (max) | load scenes/s/worker best (median)")
     print(head)
     print("-" * len(head))
     for r in rows:
         print(f"{r['dataset']:4s} {r['n']:7d} | {r['e2e1']:8.1f} / {r['steady1']:7.1f}"
               f"{'':17s}| {r['e2e2']:7.1f} / {r['steady2']:7.1f}{'':6s}| "
               f"{r['rss1']:8.0f}, {r['rss2']:6.0f}{'':13s}| {r['bytes_mean']:9.0f} ({r['bytes_max']:6d})"
-              f"{'':7s}| {r['load_wall']:7.0f} ({r['load_cpu']:5.0f})")
+              f"{'':7s}| {r['load_best']:7.0f} ({r['load_median']:5.0f})")
     print("reference: LaneGCN 11.5 scenes/s, QCNet (AV2) 27.2 scenes/s processing; "
           "targets >= 115 (AV1) / >= 136 (AV2) per process, loading >= 1000 per worker")
 

@@ -5,16 +5,21 @@
 Scenes come from tests/graphs.random_scene sized like real scenes (AV1: 17 agents, 1,100 lane
 nodes; AV2: 40 agents, 500 lane nodes), or, with ``--real [DIR]``, the real AV1 sample CSVs under
 DIR/argoverse1 and AV2 train + val scenarios under DIR/argoverse2 (default ../shared/data), built
-by proin_pyg.data. Training peak RSS is measured in a fresh process per preset.
+by proin_pyg.data. On CPU each preset trains in a fresh child process (its own peak RSS and
+allocator settings); inference runs in this one.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -31,15 +36,32 @@ from proin_pyg.nn.proin import STAGES  # noqa: E402
 AV1_NET = dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4])
 AV1_SCENE = dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4, dilations=(1, 2, 4))
 
-PRESETS: dict[str, tuple[dict, dict]] = {
-    # name: (ProIn kwargs, random_scene kwargs)
-    "AV1 full": (AV1_NET, AV1_SCENE),
-    "AV2 full": (dict(hist_steps=50, future_steps=60, lane_attr_dim=34, dilations=[1, 2, 4, 8],
-                      num_agent_types=10, m2a_layers=2),
-                 dict(num_agents=40, num_lanes=500, hist=50, fut=60, lane_attr_dim=34,
-                      dilations=(1, 2, 4, 8), num_agent_types=10)),
-    "AV1 full, recompute": ({**AV1_NET, "checkpoint_stages": list(STAGES)}, AV1_SCENE),
-    "AV1 one-stage": ({**AV1_NET, "use_m2a_s": False, "use_m2a_m": False}, AV1_SCENE),
+#: glibc tunables of the lean preset (read at process start, so set for its child process only):
+#: blocks from 1 MB up are mmapped, so freed memory leaves the resident set at once, and given
+#: transparent huge pages, so faulting them in again costs a quarter as much (bench/README.md)
+LEAN_ENV = {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=1048576"}
+
+
+@dataclass(frozen=True)
+class Preset:
+    net: dict  # ProIn kwargs
+    scene: dict  # random_scene kwargs (sizes of the random scenes; real scenes follow hist)
+    amp: bool = False  # bfloat16 autocast, as Lightning's precision="bf16-mixed"
+    env: dict = field(default_factory=dict)  # environment of the training child
+
+
+PRESETS: dict[str, Preset] = {
+    "AV1 full": Preset(AV1_NET, AV1_SCENE),
+    "AV2 full": Preset(dict(hist_steps=50, future_steps=60, lane_attr_dim=34, dilations=[1, 2, 4, 8],
+                            num_agent_types=10, m2a_layers=2),
+                       dict(num_agents=40, num_lanes=500, hist=50, fut=60, lane_attr_dim=34,
+                            dilations=(1, 2, 4, 8), num_agent_types=10)),
+    "AV1 full, recompute": Preset({**AV1_NET, "checkpoint_stages": list(STAGES)}, AV1_SCENE),
+    "AV1 full, lean": Preset({**AV1_NET, "checkpoint_stages": list(STAGES)}, AV1_SCENE, env=LEAN_ENV),
+    "AV1 full, bf16": Preset(AV1_NET, AV1_SCENE, amp=True),
+    "AV1 full, bf16 lean": Preset({**AV1_NET, "checkpoint_stages": list(STAGES)}, AV1_SCENE, amp=True,
+                                  env=LEAN_ENV),
+    "AV1 one-stage": Preset({**AV1_NET, "use_m2a_s": False, "use_m2a_m": False}, AV1_SCENE),
 }
 
 
@@ -155,36 +177,62 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def train_peak_rss(name: str, batch_size: int, threads: int, real: str | None, mallopt_mb: int) -> float:
-    """Peak RSS (MB) of a fresh process that builds the batch and runs training steps."""
-    cmd = [sys.executable, __file__, "--child-rss", name, "--batch", str(batch_size),
-           "--threads", str(threads), "--mallopt-mb", str(mallopt_mb)] + (["--real", real] if real else [])
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    return float(out.stdout.strip().splitlines()[-1])
+def train_in_child(name: str, data: list[HeteroData], iters: int, threads: int, mallopt_mb: int,
+                   amp: bool) -> tuple[float, float, float]:
+    """Training (median scenes/s, best scenes/s, peak RSS MB) of a fresh process that loads the
+    scenes saved by this one (as a training process loads processed scenes: no raw files or maps
+    in its memory) and runs ``iters`` + 1 steps, with the preset's allocator environment."""
+    preset = PRESETS[name]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "scenes.pt"
+        torch.save(data, path)
+        cmd = [sys.executable, __file__, "--child", name, "--scenes", str(path), "--iters", str(iters),
+               "--threads", str(threads), "--mallopt-mb", "0" if preset.env else str(mallopt_mb)]
+        cmd += ["--amp"] if amp or preset.amp else []
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True,
+                             env={**os.environ, **preset.env})
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    return row["train"], row["train_best"], row["rss"]
 
 
 def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | None = None,
-            only: str | None = None, rss: bool = True, mallopt_mb: int = 1024, device: str = "cpu",
+            only: str | None = None, mallopt_mb: int = 1024, device: str = "cpu",
             amp: bool = False) -> list[dict]:
-    """One row per preset: training scenes/s, latencies, parameters and (optionally) peak RSS."""
+    """One row per preset: training scenes/s, latencies, parameters and (on CPU) peak RSS.
+
+    On CPU, training runs in a fresh child process per preset (its own peak RSS and allocator
+    settings); inference runs here."""
     torch.set_num_threads(threads)
     rows = []
-    for name, (model_kw, scene_kw) in PRESETS.items():
+    for name, preset in PRESETS.items():
         if only and only not in name:
             continue
         torch.manual_seed(0)
         dev = torch.device(device)
-        model = ProIn(**model_kw).to(dev)
-        data = [d.to(dev) for d in scenes(scene_kw, batch_size, Path(real) if real else None)]
-        batch = next(iter(DataLoader(data, batch_size=batch_size)))
+        model = ProIn(**preset.net).to(dev)
+        data = scenes(preset.scene, batch_size, Path(real) if real else None)
+        batch = next(iter(DataLoader([d.to(dev) for d in data], batch_size=batch_size)))
         print(f"{name}: {edge_summary(batch)}", flush=True)
-        train, train_best = bench_train(model, batch, iters, amp)
-        p50, p90, best, b32 = bench_infer(model, data, batch, iters, amp)
+        use_amp = amp or preset.amp
+        if dev.type == "cpu":
+            train, train_best, rss = train_in_child(name, data, iters, threads, mallopt_mb, use_amp)
+        else:
+            (train, train_best), rss = bench_train(model, batch, iters, use_amp), float("nan")
+        p50, p90, best, b32 = bench_infer(model, [d.to(dev) for d in data], batch, iters, use_amp)
         rows.append(dict(name=name, train=train, train_best=train_best, p50=p50, p90=p90, best=best,
-                         b32=b32, params=sum(p.numel() for p in model.parameters()),
-                         rss=train_peak_rss(name, batch_size, threads, real, mallopt_mb) if rss
-                         else float("nan")))
+                         b32=b32, params=sum(p.numel() for p in model.parameters()), rss=rss))
     return rows
+
+
+def child(args: argparse.Namespace) -> None:
+    """--child: train on the saved scenes, print {"train", "train_best", "rss"} as JSON."""
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    data = torch.load(args.scenes, weights_only=False)
+    model = ProIn(**PRESETS[args.child].net)
+    batch = next(iter(DataLoader(data, batch_size=len(data))))
+    train, train_best = bench_train(model, batch, args.iters, args.amp)
+    print(json.dumps(dict(train=train, train_best=train_best, rss=peak_rss_mb())))
 
 
 def main() -> None:
@@ -201,24 +249,21 @@ def main() -> None:
     ap.add_argument("--no-mallopt", action="store_true", help="same as --mallopt-mb 0")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--amp", action="store_true", help="bfloat16 autocast")
-    ap.add_argument("--child-rss", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--scenes", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.no_mallopt:
         args.mallopt_mb = 0
     mallopt = args.mallopt_mb > 0 and keep_freed_memory(args.mallopt_mb << 20)
-    if args.child_rss:
-        torch.set_num_threads(args.threads)
-        model_kw, scene_kw = PRESETS[args.child_rss]
-        data = scenes(scene_kw, args.batch, Path(args.real) if args.real else None)
-        bench_train(ProIn(**model_kw), next(iter(DataLoader(data, batch_size=args.batch))), 2)
-        print(peak_rss_mb())
+    if args.child:
+        child(args)
         return
-    rows = collect(args.threads, args.iters, args.batch, args.real, args.only, rss=args.device == "cpu",
-                   mallopt_mb=args.mallopt_mb if mallopt else 0, device=args.device, amp=args.amp)
+    rows = collect(args.threads, args.iters, args.batch, args.real, args.only, mallopt_mb=args.mallopt_mb if mallopt else 0, device=args.device, amp=args.amp)
     print(f"\ntorch {torch.__version__}, {args.device}{' bf16 autocast' if args.amp else ''}, "
           f"{args.threads} threads, batch {args.batch}, "
           f"mmap threshold {f'{args.mallopt_mb} MB' if mallopt else 'glibc default'}, {'real' if args.real else 'random'} scenes "
-          "(median; best iteration in brackets)")
+          "(median; best iteration in brackets)"
+          f"; presets with bf16 use autocast, 'lean' the glibc tunables {LEAN_ENV['GLIBC_TUNABLES']}")
     print(f"| preset | train scenes/s | train peak RSS MB | b1 p50 ms | b1 p90 ms | b{args.batch} ms | params |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:

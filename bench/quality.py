@@ -71,12 +71,13 @@ def evaluate(module: ProInModule, dm: pl.LightningDataModule, epochs: int, args:
     trainer = pl.Trainer(accelerator="auto", devices=1, max_epochs=epochs, logger=False,
                          enable_checkpointing=False, enable_model_summary=False,
                          default_root_dir=str(args.cache / "runs"), num_sanity_val_steps=0,
-                         limit_val_batches=0 if epochs else 1.0)
+                         limit_val_batches=0 if epochs else 1.0, precision=args.precision)
     start = time.perf_counter()
     if epochs:
         trainer.fit(module, datamodule=dm)
     elapsed = time.perf_counter() - start
-    trainer = pl.Trainer(accelerator="auto", devices=1, logger=False, enable_model_summary=False)
+    trainer = pl.Trainer(accelerator="auto", devices=1, logger=False, enable_model_summary=False,
+                         precision=args.precision)
     metrics = trainer.validate(module, datamodule=dm, verbose=False)[0]
     return {k.removeprefix("val_"): float(v) for k, v in metrics.items()}, elapsed
 
@@ -95,6 +96,8 @@ def main() -> None:
     parser.add_argument("--seeds", default="0", help="comma-separated; one training run per seed")
     parser.add_argument("--model-arg", action="append", default=[], metavar="NAME=YAML",
                         help="extra ProIn argument for both networks, e.g. zero_init_residual=true")
+    parser.add_argument("--precision", default="32-true",
+                        help="Lightning precision of training and validation, e.g. bf16-mixed")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = demo_config()
@@ -130,6 +133,7 @@ def main() -> None:
             rows.append((f"{name} mean of {len(runs)}", mean, sum(r[1] for r in runs) / len(runs)))
     data = "real AV1 (argoverse1-3k val, 500)" if args.real else "generated AV1 (val split)"
     extra = f", model args {' '.join(args.model_arg)}" if args.model_arg else ""
+    extra += f", precision {args.precision}" if args.precision != "32-true" else ""
     print(f"\n{data}; {epochs} epochs, stage 2 from epoch {module_args.get('stage2_start_epoch')}, "
           f"batch {args.batch_size}, {args.threads} threads, seeds {args.seeds}{extra}")
     print("| method | " + " | ".join(COLUMNS) + " | train s |")

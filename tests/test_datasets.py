@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from torch import Tensor
+from torch_geometric.data import HeteroData
 from torch_geometric.loader import DataLoader
 
 import proin_pyg.data.datasets as datasets_mod
@@ -284,6 +285,9 @@ def test_keep_freed_memory_leaves_a_users_glibc_setting(monkeypatch: pytest.Monk
     monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "131072")
     assert keep_freed_memory() is False
     monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=1048576")
+    assert keep_freed_memory() is False
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")  # no threshold: ours applies
     if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
         assert keep_freed_memory(256 << 20) is True
 
@@ -294,3 +298,71 @@ def test_datamodule_worker_loader(av2_tmp: Path) -> None:
     dm.setup("validate")
     batches = list(dm.val_dataloader())
     assert sum(b.num_graphs for b in batches) == 2
+
+
+# ---- collation --------------------------------------------------------------------------------
+
+
+def assert_batches_equal(ours, pyg) -> None:
+    """Same class, stores, attributes (values and dtypes), slices and increments."""
+    assert type(ours) is type(pyg) and ours.num_graphs == pyg.num_graphs
+    assert [s._key for s in ours.stores] == [s._key for s in pyg.stores]
+
+    def same(a, b, where: str) -> None:
+        if isinstance(b, Tensor):
+            assert isinstance(a, Tensor) and a.dtype == b.dtype and torch.equal(a, b), where
+        elif isinstance(b, dict):
+            assert a.keys() == b.keys(), where
+            for k in b:
+                same(a[k], b[k], f"{where}.{k}")
+        else:
+            assert a == b, where
+
+    for s_ours, s_pyg in zip(ours.stores, pyg.stores):
+        assert list(s_ours.keys()) == list(s_pyg.keys()), s_pyg._key
+        for name in s_pyg.keys():
+            same(s_ours[name], s_pyg[name], f"{s_pyg._key}.{name}")
+    same(ours._slice_dict, pyg._slice_dict, "slices")
+    same(ours._inc_dict, pyg._inc_dict, "increments")
+
+
+@pytest.mark.parametrize("lane_mode_edges", [False, True])
+def test_collate_scenes_equals_pyg_batching(av1_tmp: Path, av1_root: Path, av2_tmp: Path,
+                                            lane_mode_edges: bool) -> None:
+    from torch_geometric.data import Batch
+
+    from proin_pyg.data import collate_scenes
+
+    transform = InteractionGraph(lane_mode_edges=lane_mode_edges)
+    for ds in (av1(av1_tmp, av1_root, transform=transform),
+               Argoverse2Dataset(av2_tmp, "train", transform=transform, log=False)):
+        scenes = [ds[i] for i in range(len(ds))]
+        batch = collate_scenes(scenes)
+        assert_batches_equal(batch, Batch.from_data_list(scenes))
+        # offsets by hand: scene 1's lane->agent edges shifted by scene 0's lane and agent counts
+        l2a = ("lane", "to", "agent")
+        n0 = scenes[0][l2a].edge_index.size(1)
+        shift = torch.tensor([[scenes[0]["lane"].num_nodes], [scenes[0]["agent"].num_nodes]])
+        assert torch.equal(batch[l2a].edge_index[:, n0:n0 + scenes[1][l2a].edge_index.size(1)],
+                           scenes[1][l2a].edge_index + shift)
+        for i, scene in enumerate(scenes):
+            part = batch.get_example(i)
+            for store in scene.stores:
+                other = part[store._key] if store._key is not None else part
+                for name, value in store.items():
+                    if isinstance(value, Tensor):
+                        assert torch.equal(other[name], value), (store._key, name)
+    plain = [HeteroData(agent={"x": torch.full((2, 1), float(i))}) for i in range(2)]
+    assert_batches_equal(collate_scenes(plain), Batch.from_data_list(plain))  # no increment rule
+
+
+def test_collate_scenes_in_worker_processes(av2_tmp: Path) -> None:
+    """Through the data module's loader with a worker (concatenation into shared memory)."""
+    from torch_geometric.data import Batch
+
+    dm = ScenarioDataModule(dataset_class="av2", root=str(av2_tmp), batch_size=4, num_workers=1,
+                            train_split=None, test_split=None, val_split="train")
+    dm.setup("validate")
+    batch = next(iter(dm.val_dataloader()))
+    ds = dm.dataset("val")
+    assert_batches_equal(batch, Batch.from_data_list([ds[i] for i in range(4)]))

@@ -412,3 +412,28 @@ def test_folded_weight_cache_follows_parameter_updates():
     torch.testing.assert_close(after, want)
     with torch.inference_mode():
         torch.testing.assert_close(model(data).traj, want)
+
+
+def test_bf16_autocast_matches_float32_and_keeps_float32_sums():
+    """Under torch.autocast(bfloat16), as Lightning's precision="bf16-mixed" runs it: the sparse sums
+    run in float32 (CPU has no half CSR kernels) and the forecasts stay within bf16 rounding."""
+    data = scene(n=5)
+    model = small_model(checkpoint_stages=["m2a_m"]).train()
+    ref = model(data)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(data)
+        edges = EdgeSet(torch.tensor([[0, 1, 2], [0, 0, 1]]), 3, 2)
+        summed = edges.scatter_sum(torch.ones(3, 4, dtype=torch.bfloat16) / 3)
+    assert summed.dtype == torch.float32
+    torch.testing.assert_close(summed, torch.tensor([[2 / 3] * 4, [1 / 3] * 4]), rtol=0, atol=1e-2)
+    scale = ref.traj.abs().max()
+    assert (out.traj.float() - ref.traj).abs().max() < 0.05 * scale  # bf16 keeps ~3 digits
+    (out.traj.float().square().mean() + out.logits.float().square().mean()).backward()
+    grads = [p.grad for p in model.parameters()]
+    assert all(g is not None and g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
+    # inference under autocast (cached folded weights), then plain float32 (e.g. a plot callback)
+    model.eval()
+    with torch.no_grad():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            model(data)
+        torch.testing.assert_close(model(data).traj, small_model(checkpoint_stages=["m2a_m"])(data).traj)

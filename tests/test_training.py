@@ -63,21 +63,30 @@ def test_cli_fit_two_batches_then_test_writes_metrics(generated_root: Path, tmp_
     assert list(run.glob("logs/version_*/plots/*.png"))
 
 
-def test_loss_on_fixed_batch_halves_within_50_steps(generated_root: Path) -> None:
+def stage1_losses(root: Path, steps: int, bf16: bool = False) -> list[float]:
+    """Stage-1 losses of ``steps`` Adam steps on one fixed batch (optionally under bf16 autocast)."""
     torch.manual_seed(0)
-    batch = fixed_batch(generated_root)
+    batch = fixed_batch(root)
     module = ProInModule(ProIn(**{**SMALL, "hidden": 32}), stage2_start_epoch=100)
     opt = torch.optim.Adam(module.parameters(), lr=1e-2)
+    agent = batch["agent"]
+    mask = agent.y_valid.any(1)
     losses = []
-    for _ in range(50):
-        out = module.model(batch)
-        agent = batch["agent"]
-        mask = agent.y_valid.any(1)
-        loss = module.loss(out.traj[0][mask], out.prob[0][mask], agent.y[mask], agent.y_valid[mask], stage=1)["loss"]
+    for _ in range(steps):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = module.model(batch)
+            loss = module.loss(out.traj[0][mask], out.prob[0][mask], agent.y[mask], agent.y_valid[mask],
+                               stage=1)["loss"]
+        assert loss.dtype == torch.float32
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
+    return losses
+
+
+def test_loss_on_fixed_batch_halves_within_50_steps(generated_root: Path) -> None:
+    losses = stage1_losses(generated_root, 50)
     assert min(losses[-5:]) <= 0.5 * losses[0], losses
 
 
@@ -155,3 +164,13 @@ def test_self_ensemble_is_trained_per_head_and_evaluated_clustered(generated_roo
     t.fit(module, datamodule=dm)
     metrics = t.validate(module, datamodule=dm, verbose=False)[0]
     assert metrics["val_minFDE_6"] <= metrics["val_minFDE_1"] + 1e-6
+
+
+def test_bf16_mixed_precision_fit_lowers_the_loss(generated_root: Path, tmp_path: Path) -> None:
+    """Lightning's precision="bf16-mixed" (CPU autocast) trains the network end to end."""
+    losses = stage1_losses(generated_root, 30, bf16=True)
+    assert min(losses[-5:]) <= 0.7 * losses[0], losses
+    dm = datamodule(generated_root)
+    fit = trainer(tmp_path, precision="bf16-mixed", max_epochs=1, limit_train_batches=2, limit_val_batches=1)
+    fit.fit(ProInModule(ProIn(**{**SMALL, "hidden": 16})), datamodule=dm)
+    assert fit.global_step == 2 and all(torch.isfinite(v) for v in fit.callback_metrics.values())

@@ -16,10 +16,12 @@ def keep_freed_memory(threshold: int = 1 << 30) -> bool:
     page-faulted in again on every use, which costs about as much as the operation itself.
     Raising the mmap threshold (and the trim threshold to twice it) keeps that memory reused; the
     price is a higher resident set. Returns False, changing nothing, where ``mallopt`` is missing
-    or where glibc's own ``MALLOC_MMAP_THRESHOLD_`` environment variable is set (the user's choice;
-    ``MALLOC_MMAP_THRESHOLD_=131072`` restores glibc's default behaviour).
+    or where the user set glibc's mmap threshold: the ``MALLOC_MMAP_THRESHOLD_`` environment
+    variable (``MALLOC_MMAP_THRESHOLD_=131072`` restores glibc's default behaviour) or
+    ``glibc.malloc.mmap_threshold`` in ``GLIBC_TUNABLES`` (the lean recipe of docs/choices.md).
     """
-    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ or \
+            "glibc.malloc.mmap_threshold" in os.environ.get("GLIBC_TUNABLES", ""):
         return False
     try:
         mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt

@@ -1,4 +1,5 @@
 """Scenario graphs (docs/schema.md), their builders, storage, datasets, transforms and data module."""
+from .collate import collate_scenes
 from .datamodule import ScenarioDataModule, keep_freed_memory, resolve_dataset_class
 from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
 from .errors import ScenarioError
@@ -13,6 +14,7 @@ __all__ = [
     "AddAgentAgentEdges", "AddAgentLaneEdges", "AddLaneAgentEdges", "AddModeNodes",
     "Argoverse1Dataset", "Argoverse2Dataset", "InteractionGraph", "RandomFlip",
     "RandomHistoryMask", "ScenarioDataModule", "ScenarioDataset", "ScenarioError",
-    "ScenarioGraph", "build_av1_scene", "build_av2_scene", "build_scene", "decode_scene",
+    "ScenarioGraph", "build_av1_scene", "build_av2_scene", "build_scene", "collate_scenes",
+    "decode_scene",
     "encode_scene", "keep_freed_memory", "load_scene", "resolve_dataset_class", "save_scene",
 ]

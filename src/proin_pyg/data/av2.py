@@ -35,7 +35,8 @@ _COLUMNS = ["track_id", "object_type", "object_category", "timestep", "position_
 # ----------------------------------------------------------------------------------------------
 def _read_table(path: str) -> pa.Table:
     try:
-        parquet = pq.ParquetFile(path)
+        # pre_buffer=False: one small file is read faster without the coalesced read-ahead
+        parquet = pq.ParquetFile(path, pre_buffer=False)
         names = parquet.schema_arrow.names
         missing = [c for c in _COLUMNS if c not in names]
         if missing:

@@ -21,12 +21,12 @@ from typing import Any
 
 import lightning as L
 import torch
-from torch.utils.data import Sampler
-from torch_geometric.loader import DataLoader
+from torch.utils.data import DataLoader, Sampler
 from torch_geometric.transforms import BaseTransform, Compose
 
 from proin_pyg.memory import keep_freed_memory as _keep_freed_memory
 
+from .collate import collate_scenes
 from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
 from .transforms import InteractionGraph, RandomFlip, RandomHistoryMask
 
@@ -185,7 +185,7 @@ class ScenarioDataModule(L.LightningDataModule):
         hp = self.hparams
         dataset = self.dataset(stage)
         # the loader's own generator keeps its base-seed draw off the global RNG (see EpochRandomSampler)
-        return DataLoader(dataset, batch_size=hp.batch_size,
+        return DataLoader(dataset, batch_size=hp.batch_size, collate_fn=collate_scenes,
                           sampler=EpochRandomSampler(len(dataset)) if shuffle else None,
                           generator=torch.Generator().manual_seed(0),
                           num_workers=hp.num_workers, pin_memory=hp.pin_memory,

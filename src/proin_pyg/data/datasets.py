@@ -183,7 +183,10 @@ class ScenarioDataset(Dataset):
         return len(self._names)
 
     def get(self, idx: int) -> ScenarioGraph:
-        return load_scene(os.path.join(self.processed_dir, self._names[idx] + SUFFIX), ScenarioGraph)
+        folder = self.__dict__.get("_get_dir")
+        if folder is None:  # the config hash, once (a few % of the loading time otherwise)
+            folder = self._get_dir = self.processed_dir
+        return load_scene(os.path.join(folder, self._names[idx] + SUFFIX), ScenarioGraph)
 
     @property
     def scenario_ids(self) -> list[str]:

@@ -38,21 +38,35 @@ MIN_HEADING_DISP = 0.01
 class ScenarioGraph(HeteroData):
     """HeteroData whose ``data['mode'].agent_index`` is offset by the agent count when batched.
 
-    ``__inc__`` is also a faster equivalent of HeteroData's for the other keys (collation calls it
-    once per scene and attribute): 0 for keys without ``index``/``batch``, and the (source,
-    target) node counts for ``edge_index`` read from the node stores directly.
+    Batching increments follow :meth:`increment_of`, which both ``__inc__`` (PyG's collation) and
+    :func:`~proin_pyg.data.collate.collate_scenes` (the vectorised one) read; it is also a faster
+    equivalent of HeteroData's rule for the other keys: 0 for keys without ``index``/``batch``, the
+    (source, target) node counts for ``edge_index``.
     """
 
-    def __inc__(self, key: str, value: object, store: object = None, *args, **kwargs) -> object:
+    @staticmethod
+    def increment_of(key: str, store_key: object) -> tuple[str, ...] | None:
+        """Node types whose counts offset attribute ``key`` of store ``store_key`` when batched:
+        () none, (t,) the count of t, (s, d) one row per type; None: HeteroData's ``__inc__``."""
         if "index" not in key and "batch" not in key:
-            return 0
-        store_key = getattr(store, "_key", None)
+            return ()
         if key == "agent_index" and store_key == "mode":
-            return self._node_store_dict["agent"].num_nodes
-        if key == "edge_index" and isinstance(store, EdgeStorage):
-            nodes = self._node_store_dict
-            return torch.tensor([[nodes[store_key[0]].num_nodes], [nodes[store_key[-1]].num_nodes]])
-        return super().__inc__(key, value, store, *args, **kwargs)
+            return ("agent",)
+        if key == "edge_index" and isinstance(store_key, tuple):
+            return (store_key[0], store_key[-1])
+        return None
+
+    def __inc__(self, key: str, value: object, store: object = None, *args, **kwargs) -> object:
+        store_key = getattr(store, "_key", None)
+        types = self.increment_of(key, store_key)
+        if types is None or (len(types) == 2 and not isinstance(store, EdgeStorage)):
+            return super().__inc__(key, value, store, *args, **kwargs)
+        if not types:
+            return 0
+        nodes = self._node_store_dict
+        if len(types) == 1:
+            return nodes[types[0]].num_nodes
+        return torch.tensor([[nodes[t].num_nodes] for t in types])
 
 
 class LaneQuery(Protocol):

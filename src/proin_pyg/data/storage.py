@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 import re
 import struct
@@ -71,6 +72,7 @@ class _Writer:
         self.entries: list[list[Any]] = []
         self.chunks: list[bytes] = []
         self.size = 0
+        self.memo: dict[str, Any] = {}  # values several codecs derive (lane run ends)
 
     def array(self, arr: np.ndarray) -> tuple[str, list[int], int, int]:
         """Append ``arr``; returns (numpy dtype name, shape, offset, nbytes)."""
@@ -199,10 +201,16 @@ def _encode_chain(w: _Writer, data: HeteroData, store: tuple[str, str, str], val
     keys = index[0] * num + index[1]
     if keys.size and (index.min() < 0 or index.max() >= num or np.any(np.diff(keys) <= 0)):
         return False
-    chain = _chain_edges(_run_end(_runs(lane_id.numpy())[1]), hops)
-    inside = np.isin(keys, chain, assume_unique=True)
-    if int(inside.sum()) != chain.size:
+    run_end = w.memo.get("run_end")
+    if run_end is None:
+        run_end = w.memo["run_end"] = _run_end(_runs(lane_id.numpy())[1])
+    chain = _chain_edges(run_end, hops)
+    # both sorted and unique: membership by binary search (np.isin sorts them again)
+    pos = np.searchsorted(keys, chain)
+    if chain.size and (pos[-1] >= keys.size or not np.array_equal(keys[pos], chain)):
         return False
+    inside = np.zeros(keys.size, dtype=bool)
+    inside[pos] = True
     rest = index[:, ~inside]
     w.add(store, "edge_index", "chain", [_narrow(rest)], "int64", list(value.shape), hops)
     return True
@@ -306,7 +314,7 @@ def _tensor(arr: np.ndarray, dtype: str) -> Tensor:
 
 
 def _unbits(bits: np.ndarray, shape: list[int]) -> np.ndarray:
-    count = int(np.prod(shape)) if shape else 1
+    count = math.prod(shape)
     return np.unpackbits(bits, count=count).reshape(shape)
 
 
@@ -377,11 +385,12 @@ def _lane_lengths(stores: dict) -> np.ndarray:
     return lengths
 
 
+_RANK = {"rle": 0, "rev": 3, "same": 2, "lanex": 1, "chain": 2}
+
+
 def _order(entries: list[list[Any]]) -> list[int]:
     """Decoding order: values that others derive from first (lane_id, lane.x, pre_d)."""
-    def rank(e: list[Any]) -> int:
-        return {"rle": 0, "rev": 3, "same": 2, "lanex": 1, "chain": 2}.get(e[2], 1)
-    return sorted(range(len(entries)), key=lambda i: rank(entries[i]))
+    return sorted(range(len(entries)), key=lambda i: _RANK.get(entries[i][2], 1))
 
 
 def decode_scene(buf: bytes | bytearray, cls: type[HeteroData] | None = None) -> HeteroData:

@@ -54,9 +54,11 @@ def _radius_pairs(src_pos: np.ndarray, dst_pos: np.ndarray,
     Returns:
         (src, dst) int64 [E] each, sorted by target then source.
     """
-    dist2 = np.subtract(dst_pos[:, 0:1], src_pos[:, 0])  # [D, S], reused in place below
+    # contiguous source columns: the broadcast subtraction runs several times faster on them
+    sx, sy = np.ascontiguousarray(src_pos[:, 0]), np.ascontiguousarray(src_pos[:, 1])
+    dist2 = np.subtract(dst_pos[:, 0:1], sx)  # [D, S], reused in place below
     dist2 *= dist2
-    dy = np.subtract(dst_pos[:, 1:2], src_pos[:, 1])
+    dy = np.subtract(dst_pos[:, 1:2], sy)
     dy *= dy
     dist2 += dy
     limit = np.square(radius)[:, None] if isinstance(radius, np.ndarray) else radius * radius
@@ -80,6 +82,8 @@ def _set_edges(data: HeteroData, edge_type: tuple[str, str, str], src: np.ndarra
 
 
 def _np(t: Tensor) -> np.ndarray:
+    if t.device.type == "cpu" and not t.requires_grad:
+        return t.numpy()
     return t.detach().cpu().numpy()
 
 
@@ -141,10 +145,9 @@ def add_mode_nodes(data: HeteroData, num_modes: int, lane_mode_edges: bool = Fal
     k = int(num_modes)
     n = data["agent"].num_nodes
     nodes = np.arange(n * k)
-    mode = data["mode"]
-    mode.agent_index = torch.from_numpy(nodes // k)
-    mode.mode_index = torch.from_numpy(nodes % k)
-    mode.num_nodes = n * k
+    # the store's mapping directly (as in _set_edges)
+    data["mode"]._mapping.update(agent_index=torch.from_numpy(nodes // k),
+                                 mode_index=torch.from_numpy(nodes % k), num_nodes=n * k)
     if not lane_mode_edges:
         return
     if LANE_TO_AGENT not in data.edge_types:

@@ -157,6 +157,12 @@ class InteractionConv(MessagePassing):
         return self._fold_cache[1]
 
     def _fold(self) -> _Folded:
+        """In float32 even under autocast: the products are then exact to float32 and a cached
+        one serves autocast and plain calls alike (autocast casts it for each matrix product)."""
+        with torch.autocast(self.w1.weight.device.type, enabled=False):
+            return self._fold_float()
+
+    def _fold_float(self) -> _Folded:
         h, s = self.hidden, self.src_channels
         w = self.phi2.lin1.weight  # [h, 2h + S]: a-block, m-block, Δd-block
         w_e = w[:, h + s:]

@@ -75,13 +75,23 @@ class SparseOp:
         """M x: [shape[1], C] -> [shape[0], C]."""
         if self.gather_index is not None:
             return x.index_select(0, self.gather_index)
-        return self._get(False, x.dtype) @ x.contiguous()
+        return self._product(False, x)
 
     def apply_t(self, g: Tensor) -> Tensor:
         """M^T g: [shape[0], C] -> [shape[1], C]."""
         if self.gather_index_t is not None:
             return g.index_select(0, self.gather_index_t)
-        return self._get(True, g.dtype) @ g.contiguous()
+        return self._product(True, g)
+
+    def _product(self, transpose: bool, x: Tensor) -> Tensor:
+        """CSR x dense. Half-precision input (bfloat16 autocast) is summed in float32: CPU has no
+        half CSR kernels, and the sums of many edges keep their precision; the result is float32."""
+        if x.dtype in (torch.float16, torch.bfloat16):
+            x = x.float()
+        if torch.is_autocast_enabled(x.device.type):  # autocast would cast the product to half
+            with torch.autocast(x.device.type, enabled=False):
+                return self._get(transpose, x.dtype) @ x.contiguous()
+        return self._get(transpose, x.dtype) @ x.contiguous()
 
 
 class _SpMM(torch.autograd.Function):

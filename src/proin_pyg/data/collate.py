@@ -1,0 +1,136 @@
+"""Batching scenario graphs: ``Batch.from_data_list``'s result, one vectorised step per attribute.
+
+PyG's collation handles any attribute generically: per attribute it asks every scene for its
+increment (``__inc__``) and adds it scene by scene before one concatenation. For
+:class:`~proin_pyg.data.scene.ScenarioGraph`, whose increments are node counts by a fixed rule
+(:meth:`~proin_pyg.data.scene.ScenarioGraph.increment_of`), :func:`collate_scenes` reads the node
+counts once per batch and adds all offsets of an attribute in one operation; values that are not
+tensors go through PyG's own collation. The result is a ``torch_geometric.data.Batch`` with the same
+attributes, slices and increments as ``Batch.from_data_list`` (tested), so ``get_example``,
+``to_data_list`` and device transfer work as usual. About 3x faster on AV1 scenes
+(bench/README.md).
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import torch
+from torch import Tensor
+from torch.utils.data import get_worker_info
+from torch_geometric.data import Batch, HeteroData
+from torch_geometric.data.collate import _collate as pyg_collate
+from torch_geometric.data.storage import NodeStorage
+
+
+def _cumsum(counts: Tensor) -> Tensor:
+    """[B] -> [B + 1] exclusive prefix sums (PyG's slice layout)."""
+    out = counts.new_zeros(counts.numel() + 1)
+    torch.cumsum(counts, 0, out=out[1:])
+    return out
+
+
+def _cat(values: Sequence[Tensor], dim: int) -> Tensor:
+    """``torch.cat``; in a DataLoader worker straight into shared memory (as PyG does), which
+    saves the copy that sending the batch to the main process would make."""
+    out = None
+    if get_worker_info() is not None:
+        elem = values[0]
+        shape = list(elem.shape)
+        shape[dim] = sum(v.shape[dim] for v in values)
+        numel = 1
+        for s in shape:
+            numel *= s
+        storage = elem.untyped_storage()._new_shared(numel * elem.element_size(), device=elem.device)
+        out = elem.new(storage).resize_(*shape)
+    return torch.cat(values, dim=dim, out=out)
+
+
+def collate_scenes(data_list: Sequence[HeteroData]) -> Batch:
+    """Batch scenario graphs (a ``collate_fn`` for ``torch.utils.data.DataLoader``).
+
+    Args:
+        data_list: scenes of one class with the same stores and attributes (as a dataset yields
+            them). Scenes of a class without ``increment_of`` (plain ``HeteroData``) are handed to
+            ``Batch.from_data_list``.
+
+    Returns:
+        the ``Batch`` that ``Batch.from_data_list(data_list)`` returns.
+    """
+    first = data_list[0]
+    rule = getattr(type(first), "increment_of", None)
+    if rule is None or isinstance(first, Batch):
+        return Batch.from_data_list(list(data_list))
+    out = Batch(_base_cls=type(first))
+    out.stores_as(first)
+    by_key: dict[Any, list] = {store._key: [] for store in first.stores}
+    for data in data_list:
+        for store in data.stores:
+            by_key[store._key].append(store)
+    counts = {t: torch.tensor([d._node_store_dict[t].num_nodes for d in data_list])
+              for t in first.node_types}
+    offsets = {t: _cumsum(c) for t, c in counts.items()}  # [B + 1]
+    slice_dict: dict[Any, dict] = {}
+    inc_dict: dict[Any, dict] = {}
+    for out_store in out.stores:
+        key = out_store._key
+        stores = by_key[key]
+        for attr in stores[0].keys():
+            values = [store[attr] for store in stores]
+            if attr == "num_nodes":
+                out_store._num_nodes = values
+                out_store.num_nodes = sum(values)
+                continue
+            if attr == "ptr":
+                continue
+            elem = values[0]
+            inc_types = rule(attr, key)
+            if (inc_types is not None and isinstance(elem, Tensor) and elem.layout == torch.strided
+                    and elem.dim() > 0):
+                value, slices, incs = _collate_tensor(first, attr, values, stores[0], inc_types,
+                                                      offsets)
+            else:  # strings, lists, scalars, or an increment only __inc__ knows
+                value, slices, incs = pyg_collate(attr, values, list(data_list), stores, True)
+            out_store[attr] = value
+            if key is None:
+                slice_dict[attr], inc_dict[attr] = slices, incs
+            else:
+                slice_dict.setdefault(key, {})[attr] = slices
+                inc_dict.setdefault(key, {})[attr] = incs
+        if isinstance(stores[0], NodeStorage) and stores[0].can_infer_num_nodes:
+            c = counts[key] if key in counts else torch.tensor([s.num_nodes or 0 for s in stores])
+            out_store.batch = torch.arange(len(stores)).repeat_interleave(c)
+            out_store.ptr = _cumsum(c)
+    out._num_graphs = len(data_list)
+    out._slice_dict = slice_dict
+    out._inc_dict = inc_dict
+    return out
+
+
+def _collate_tensor(first: HeteroData, attr: str, values: list[Tensor], store: Any,
+                    inc_types: tuple[str, ...], offsets: dict[str, Tensor]
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+    """One tensor attribute: (concatenation with offsets added, slices [B + 1], increments).
+
+    ``inc_types``: () no increment, (t,) node counts of type t, (s, d) one row per type."""
+    cat_dim = first.__cat_dim__(attr, values[0], store)
+    if cat_dim is None:  # stacked along a new leading dimension
+        values, cat_dim = [v.unsqueeze(0) for v in values], 0
+    dim = cat_dim if cat_dim >= 0 else values[0].dim() + cat_dim
+    sizes = torch.tensor([v.shape[dim] for v in values])
+    slices = _cumsum(sizes)
+    if not inc_types:
+        return _cat(values, dim), slices, torch.zeros(len(values), dtype=torch.long)
+    value = _cat(values, dim)
+    if len(inc_types) == 1:  # scalar increments
+        incs = offsets[inc_types[0]][:-1]
+        if value.numel():
+            shape = [1] * value.dim()
+            shape[dim] = -1
+            value += incs.repeat_interleave(sizes).view(shape).to(value.dtype)
+        return value, slices, incs
+    # (source type, target type): one row per type, e.g. edge_index [2, E]
+    incs = torch.stack([offsets[t][:-1] for t in inc_types], 1)  # [B, rows]
+    if value.numel():
+        per_item = incs.repeat_interleave(sizes, dim=0).t().to(value.dtype)  # [rows, total]
+        value += per_item if dim == value.dim() - 1 else per_item.t()
+    return value, slices, incs.unsqueeze(-1)
