@@ -207,6 +207,8 @@ def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | 
     for name, preset in PRESETS.items():
         if only and only not in name:
             continue
+        if device != "cpu" and (preset.env or (amp and preset.amp)):
+            continue  # allocator tunables are about CPU memory; --amp already runs every preset in bf16
         torch.manual_seed(0)
         dev = torch.device(device)
         model = ProIn(**preset.net).to(dev)
