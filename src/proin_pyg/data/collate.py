@@ -12,6 +12,7 @@ attributes, slices and increments as ``Batch.from_data_list`` (tested), so ``get
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import torch
@@ -37,10 +38,8 @@ def _cat(values: Sequence[Tensor], dim: int) -> Tensor:
         elem = values[0]
         shape = list(elem.shape)
         shape[dim] = sum(v.shape[dim] for v in values)
-        numel = 1
-        for s in shape:
-            numel *= s
-        storage = elem.untyped_storage()._new_shared(numel * elem.element_size(), device=elem.device)
+        nbytes = math.prod(shape) * elem.element_size()
+        storage = elem.untyped_storage()._new_shared(nbytes, device=elem.device)
         out = elem.new(storage).resize_(*shape)
     return torch.cat(values, dim=dim, out=out)
 
@@ -97,9 +96,8 @@ def collate_scenes(data_list: Sequence[HeteroData]) -> Batch:
                 slice_dict.setdefault(key, {})[attr] = slices
                 inc_dict.setdefault(key, {})[attr] = incs
         if isinstance(stores[0], NodeStorage) and stores[0].can_infer_num_nodes:
-            c = counts[key] if key in counts else torch.tensor([s.num_nodes or 0 for s in stores])
-            out_store.batch = torch.arange(len(stores)).repeat_interleave(c)
-            out_store.ptr = _cumsum(c)
+            out_store.batch = torch.arange(len(stores)).repeat_interleave(counts[key])
+            out_store.ptr = offsets[key].clone()  # its own tensor, as PyG makes it
     out._num_graphs = len(data_list)
     out._slice_dict = slice_dict
     out._inc_dict = inc_dict

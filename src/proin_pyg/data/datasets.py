@@ -17,6 +17,7 @@ what to download and the layout expected.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -182,11 +183,13 @@ class ScenarioDataset(Dataset):
     def len(self) -> int:
         return len(self._names)
 
+    @functools.cached_property
+    def _folder(self) -> str:
+        """``processed_dir`` once: hashing the config for every scene cost a few % of loading."""
+        return self.processed_dir
+
     def get(self, idx: int) -> ScenarioGraph:
-        folder = self.__dict__.get("_get_dir")
-        if folder is None:  # the config hash, once (a few % of the loading time otherwise)
-            folder = self._get_dir = self.processed_dir
-        return load_scene(os.path.join(folder, self._names[idx] + SUFFIX), ScenarioGraph)
+        return load_scene(os.path.join(self._folder, self._names[idx] + SUFFIX), ScenarioGraph)
 
     @property
     def scenario_ids(self) -> list[str]:

@@ -19,7 +19,6 @@ from typing import Protocol, Sequence, Union
 import numpy as np
 import torch
 from torch_geometric.data import HeteroData
-from torch_geometric.data.storage import EdgeStorage
 
 from . import av1, av2
 from .errors import ScenarioError
@@ -59,7 +58,7 @@ class ScenarioGraph(HeteroData):
     def __inc__(self, key: str, value: object, store: object = None, *args, **kwargs) -> object:
         store_key = getattr(store, "_key", None)
         types = self.increment_of(key, store_key)
-        if types is None or (len(types) == 2 and not isinstance(store, EdgeStorage)):
+        if types is None:
             return super().__inc__(key, value, store, *args, **kwargs)
         if not types:
             return 0

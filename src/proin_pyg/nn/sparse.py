@@ -88,10 +88,8 @@ class SparseOp:
         half CSR kernels, and the sums of many edges keep their precision; the result is float32."""
         if x.dtype in (torch.float16, torch.bfloat16):
             x = x.float()
-        if torch.is_autocast_enabled(x.device.type):  # autocast would cast the product to half
-            with torch.autocast(x.device.type, enabled=False):
-                return self._get(transpose, x.dtype) @ x.contiguous()
-        return self._get(transpose, x.dtype) @ x.contiguous()
+        with torch.autocast(x.device.type, enabled=False):  # else autocast casts it back to half
+            return self._get(transpose, x.dtype) @ x.contiguous()
 
 
 class _SpMM(torch.autograd.Function):
