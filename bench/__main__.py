@@ -47,8 +47,7 @@ def rows_for(data_rows: list[dict], model_rows: list[dict]) -> list[tuple[str, f
         ("AV2 loading, scenes/s per worker (median of 5 passes)", d["av2"]["load_median"], float("nan"),
          "higher", ">= 1000"),
     ]
-    for name in ("AV1 full", "AV1 full, recompute", "AV1 full, lean", "AV1 full, bf16", "AV1 full, bf16 lean",
-                 "AV2 full", "AV1 one-stage"):
+    for name in model_bench.PRESETS:
         if name in m:
             r = m[name]
             ref = 5.96 if name.startswith("AV1") else float("nan")

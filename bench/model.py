@@ -36,10 +36,13 @@ from proin_pyg.nn.proin import STAGES  # noqa: E402
 AV1_NET = dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4])
 AV1_SCENE = dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4, dilations=(1, 2, 4))
 
-#: glibc tunables of the lean preset (read at process start, so set for its child process only):
-#: blocks from 1 MB up are mmapped, so freed memory leaves the resident set at once, and given
-#: transparent huge pages, so faulting them in again costs a quarter as much (bench/README.md)
-LEAN_ENV = {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=1048576"}
+
+
+def lean_env(mmap_threshold_mb: int) -> dict[str, str]:
+    """glibc tunables of the lean presets (read at process start, so set for the child only):
+    blocks from ``mmap_threshold_mb`` MB up are mmapped, so freed memory leaves the resident set
+    at once, and get transparent huge pages, so faulting them in again costs a quarter as much."""
+    return {"GLIBC_TUNABLES": f"glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold={mmap_threshold_mb << 20}"}
 
 
 @dataclass(frozen=True)
@@ -48,19 +51,23 @@ class Preset:
     scene: dict  # random_scene kwargs (sizes of the random scenes; real scenes follow hist)
     amp: bool = False  # bfloat16 autocast, as Lightning's precision="bf16-mixed"
     env: dict = field(default_factory=dict)  # environment of the training child
+    matmul: str = "highest"  # torch.set_float32_matmul_precision (proin_pyg.precision)
 
 
+RECOMPUTE = {**AV1_NET, "checkpoint_stages": list(STAGES)}
 PRESETS: dict[str, Preset] = {
     "AV1 full": Preset(AV1_NET, AV1_SCENE),
     "AV2 full": Preset(dict(hist_steps=50, future_steps=60, lane_attr_dim=34, dilations=[1, 2, 4, 8],
                             num_agent_types=10, m2a_layers=2),
                        dict(num_agents=40, num_lanes=500, hist=50, fut=60, lane_attr_dim=34,
                             dilations=(1, 2, 4, 8), num_agent_types=10)),
-    "AV1 full, recompute": Preset({**AV1_NET, "checkpoint_stages": list(STAGES)}, AV1_SCENE),
-    "AV1 full, lean": Preset({**AV1_NET, "checkpoint_stages": list(STAGES)}, AV1_SCENE, env=LEAN_ENV),
+    "AV1 full, recompute": Preset(RECOMPUTE, AV1_SCENE),
+    "AV1 full, lean": Preset(RECOMPUTE, AV1_SCENE, env=lean_env(1)),
+    "AV1 full, bf16 matmul": Preset(AV1_NET, AV1_SCENE, matmul="medium"),
+    "AV1 full, bf16 matmul, lean": Preset({**RECOMPUTE, "chunk_edges": 16384}, AV1_SCENE,
+                                          env=lean_env(9), matmul="medium"),
     "AV1 full, bf16": Preset(AV1_NET, AV1_SCENE, amp=True),
-    "AV1 full, bf16 lean": Preset({**AV1_NET, "checkpoint_stages": list(STAGES)}, AV1_SCENE, amp=True,
-                                  env=LEAN_ENV),
+    "AV1 full, bf16 lean": Preset(RECOMPUTE, AV1_SCENE, amp=True, env=lean_env(1)),
     "AV1 one-stage": Preset({**AV1_NET, "use_m2a_s": False, "use_m2a_m": False}, AV1_SCENE),
 }
 
@@ -219,8 +226,11 @@ def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | 
         if dev.type == "cpu":
             train, train_best, rss = train_in_child(name, data, iters, threads, mallopt_mb, use_amp)
         else:
+            torch.set_float32_matmul_precision(preset.matmul)
             (train, train_best), rss = bench_train(model, batch, iters, use_amp), float("nan")
+        torch.set_float32_matmul_precision(preset.matmul)
         p50, p90, best, b32 = bench_infer(model, [d.to(dev) for d in data], batch, iters, use_amp)
+        torch.set_float32_matmul_precision("highest")
         rows.append(dict(name=name, train=train, train_best=train_best, p50=p50, p90=p90, best=best,
                          b32=b32, params=sum(p.numel() for p in model.parameters()), rss=rss))
     return rows
@@ -230,6 +240,7 @@ def child(args: argparse.Namespace) -> None:
     """--child: train on the saved scenes, print {"train", "train_best", "rss"} as JSON."""
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    torch.set_float32_matmul_precision(PRESETS[args.child].matmul)
     data = torch.load(args.scenes, weights_only=False)
     model = ProIn(**PRESETS[args.child].net)
     batch = next(iter(DataLoader(data, batch_size=len(data))))
@@ -265,7 +276,8 @@ def main() -> None:
           f"{args.threads} threads, batch {args.batch}, "
           f"mmap threshold {f'{args.mallopt_mb} MB' if mallopt else 'glibc default'}, {'real' if args.real else 'random'} scenes "
           "(median; best iteration in brackets)"
-          f"; presets with bf16 use autocast, 'lean' the glibc tunables {LEAN_ENV['GLIBC_TUNABLES']}")
+          "; 'bf16': autocast; 'bf16 matmul': float32 with torch.set_float32_matmul_precision('medium');"
+          " 'lean': glibc tunables (bench/README.md)")
     print(f"| preset | train scenes/s | train peak RSS MB | b1 p50 ms | b1 p90 ms | b{args.batch} ms | params |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:

@@ -98,8 +98,11 @@ def main() -> None:
                         help="extra ProIn argument for both networks, e.g. zero_init_residual=true")
     parser.add_argument("--precision", default="32-true",
                         help="Lightning precision of training and validation, e.g. bf16-mixed")
+    parser.add_argument("--matmul-precision", default="highest", choices=["highest", "high", "medium"],
+                        help="torch.set_float32_matmul_precision (proin_pyg.precision.MatmulPrecision)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_float32_matmul_precision(args.matmul_precision)
     cfg = demo_config()
     args.batch_size = args.batch_size or cfg["data"]["init_args"]["batch_size"]
     epochs = args.epochs or cfg["trainer"]["max_epochs"]
@@ -134,6 +137,7 @@ def main() -> None:
     data = "real AV1 (argoverse1-3k val, 500)" if args.real else "generated AV1 (val split)"
     extra = f", model args {' '.join(args.model_arg)}" if args.model_arg else ""
     extra += f", precision {args.precision}" if args.precision != "32-true" else ""
+    extra += f", float32 matmul precision {args.matmul_precision}" if args.matmul_precision != "highest" else ""
     print(f"\n{data}; {epochs} epochs, stage 2 from epoch {module_args.get('stage2_start_epoch')}, "
           f"batch {args.batch_size}, {args.threads} threads, seeds {args.seeds}{extra}")
     print("| method | " + " | ".join(COLUMNS) + " | train s |")

@@ -174,3 +174,19 @@ def test_bf16_mixed_precision_fit_lowers_the_loss(generated_root: Path, tmp_path
     fit = trainer(tmp_path, precision="bf16-mixed", max_epochs=1, limit_train_batches=2, limit_val_batches=1)
     fit.fit(ProInModule(ProIn(**{**SMALL, "hidden": 16})), datamodule=dm)
     assert fit.global_step == 2 and all(torch.isfinite(v) for v in fit.callback_metrics.values())
+
+
+def test_matmul_precision_callback_sets_the_process_setting(generated_root: Path, tmp_path: Path) -> None:
+    from proin_pyg.precision import MatmulPrecision
+
+    before = torch.get_float32_matmul_precision()
+    try:
+        fit = trainer(tmp_path, callbacks=[MatmulPrecision("medium")], max_epochs=1,
+                      limit_train_batches=2, limit_val_batches=1)
+        fit.fit(ProInModule(ProIn(**{**SMALL, "hidden": 16})), datamodule=datamodule(generated_root))
+        assert torch.get_float32_matmul_precision() == "medium" and fit.global_step == 2
+        assert all(torch.isfinite(v) for v in fit.callback_metrics.values())
+    finally:
+        torch.set_float32_matmul_precision(before)
+    with pytest.raises(ValueError, match="bf16"):
+        MatmulPrecision("bf16")
