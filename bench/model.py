@@ -37,7 +37,6 @@ AV1_NET = dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2,
 AV1_SCENE = dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4, dilations=(1, 2, 4))
 
 
-
 def lean_env(mmap_threshold_mb: int) -> dict[str, str]:
     """glibc tunables of the lean presets (read at process start, so set for the child only):
     blocks from ``mmap_threshold_mb`` MB up are mmapped, so freed memory leaves the resident set
@@ -219,17 +218,17 @@ def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | 
         torch.manual_seed(0)
         dev = torch.device(device)
         model = ProIn(**preset.net).to(dev)
-        data = scenes(preset.scene, batch_size, Path(real) if real else None)
-        batch = next(iter(DataLoader([d.to(dev) for d in data], batch_size=batch_size)))
+        data = scenes(preset.scene, batch_size, Path(real) if real else None)  # CPU, for the child
+        on_dev = [d.to(dev) for d in data]
+        batch = next(iter(DataLoader(on_dev, batch_size=batch_size)))
         print(f"{name}: {edge_summary(batch)}", flush=True)
         use_amp = amp or preset.amp
+        torch.set_float32_matmul_precision(preset.matmul)
         if dev.type == "cpu":
             train, train_best, rss = train_in_child(name, data, iters, threads, mallopt_mb, use_amp)
         else:
-            torch.set_float32_matmul_precision(preset.matmul)
             (train, train_best), rss = bench_train(model, batch, iters, use_amp), float("nan")
-        torch.set_float32_matmul_precision(preset.matmul)
-        p50, p90, best, b32 = bench_infer(model, [d.to(dev) for d in data], batch, iters, use_amp)
+        p50, p90, best, b32 = bench_infer(model, on_dev, batch, iters, use_amp)
         torch.set_float32_matmul_precision("highest")
         rows.append(dict(name=name, train=train, train_best=train_best, p50=p50, p90=p90, best=best,
                          b32=b32, params=sum(p.numel() for p in model.parameters()), rss=rss))
@@ -271,7 +270,8 @@ def main() -> None:
     if args.child:
         child(args)
         return
-    rows = collect(args.threads, args.iters, args.batch, args.real, args.only, mallopt_mb=args.mallopt_mb if mallopt else 0, device=args.device, amp=args.amp)
+    rows = collect(args.threads, args.iters, args.batch, args.real, args.only,
+                   mallopt_mb=args.mallopt_mb if mallopt else 0, device=args.device, amp=args.amp)
     print(f"\ntorch {torch.__version__}, {args.device}{' bf16 autocast' if args.amp else ''}, "
           f"{args.threads} threads, batch {args.batch}, "
           f"mmap threshold {f'{args.mallopt_mb} MB' if mallopt else 'glibc default'}, {'real' if args.real else 'random'} scenes "
