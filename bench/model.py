@@ -29,7 +29,7 @@ from torch_geometric.loader import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from graphs import random_scene  # noqa: E402
 
-from proin_pyg.memory import keep_freed_memory  # noqa: E402
+from proin_pyg.memory import keep_freed_memory, malloc_env  # noqa: E402
 from proin_pyg.nn import ProIn  # noqa: E402
 from proin_pyg.nn.proin import STAGES  # noqa: E402
 
@@ -51,6 +51,7 @@ class Preset:
     amp: bool = False  # bfloat16 autocast, as Lightning's precision="bf16-mixed"
     env: dict = field(default_factory=dict)  # environment of the training child
     matmul: str = "highest"  # torch.set_float32_matmul_precision (proin_pyg.precision)
+    malloc: str = ""  # "jemalloc" / "tcmalloc": preloaded in the child (proin_pyg.memory.malloc_env)
 
 
 RECOMPUTE = {**AV1_NET, "checkpoint_stages": list(STAGES)}
@@ -60,13 +61,14 @@ PRESETS: dict[str, Preset] = {
                             num_agent_types=10, m2a_layers=2),
                        dict(num_agents=40, num_lanes=500, hist=50, fut=60, lane_attr_dim=34,
                             dilations=(1, 2, 4, 8), num_agent_types=10)),
+    "AV1 full, jemalloc": Preset(AV1_NET, AV1_SCENE, malloc="jemalloc"),
     "AV1 full, recompute": Preset(RECOMPUTE, AV1_SCENE),
-    "AV1 full, lean": Preset(RECOMPUTE, AV1_SCENE, env=lean_env(1)),
+    "AV1 full, lean": Preset(RECOMPUTE, AV1_SCENE, malloc="jemalloc"),
+    "AV1 full, lean, glibc": Preset(RECOMPUTE, AV1_SCENE, env=lean_env(1)),
     "AV1 full, bf16 matmul": Preset(AV1_NET, AV1_SCENE, matmul="medium"),
-    "AV1 full, bf16 matmul, lean": Preset({**RECOMPUTE, "chunk_edges": 16384}, AV1_SCENE,
-                                          env=lean_env(9), matmul="medium"),
+    "AV1 full, bf16 matmul, lean": Preset(RECOMPUTE, AV1_SCENE, matmul="medium", malloc="jemalloc"),
     "AV1 full, bf16": Preset(AV1_NET, AV1_SCENE, amp=True),
-    "AV1 full, bf16 lean": Preset(RECOMPUTE, AV1_SCENE, amp=True, env=lean_env(1)),
+    "AV1 full, bf16 lean": Preset(RECOMPUTE, AV1_SCENE, amp=True, malloc="jemalloc"),
     "AV1 one-stage": Preset({**AV1_NET, "use_m2a_s": False, "use_m2a_m": False}, AV1_SCENE),
 }
 
@@ -187,16 +189,20 @@ def train_in_child(name: str, data: list[HeteroData], iters: int, threads: int, 
                    amp: bool) -> tuple[float, float, float]:
     """Training (median scenes/s, best scenes/s, peak RSS MB) of a fresh process that loads the
     scenes saved by this one (as a training process loads processed scenes: no raw files or maps
-    in its memory) and runs ``iters`` + 1 steps, with the preset's allocator environment."""
+    in its memory) and runs ``iters`` + 1 steps, with the preset's allocator environment.
+
+    Raises:
+        FileNotFoundError: the preset's allocator library is not installed.
+    """
     preset = PRESETS[name]
+    env = {**preset.env, **(malloc_env(preset.malloc) if preset.malloc else {})}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "scenes.pt"
         torch.save(data, path)
         cmd = [sys.executable, __file__, "--child", name, "--scenes", str(path), "--iters", str(iters),
-               "--threads", str(threads), "--mallopt-mb", "0" if preset.env else str(mallopt_mb)]
+               "--threads", str(threads), "--mallopt-mb", "0" if env else str(mallopt_mb)]
         cmd += ["--amp"] if amp or preset.amp else []
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True,
-                             env={**os.environ, **preset.env})
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, **env})
     row = json.loads(out.stdout.strip().splitlines()[-1])
     return row["train"], row["train_best"], row["rss"]
 
@@ -213,8 +219,14 @@ def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | 
     for name, preset in PRESETS.items():
         if only and only not in name:
             continue
-        if device != "cpu" and (preset.env or (amp and preset.amp)):
-            continue  # allocator tunables are about CPU memory; --amp already runs every preset in bf16
+        if device != "cpu" and (preset.env or preset.malloc or (amp and preset.amp)):
+            continue  # allocator settings are about CPU memory; --amp already runs every preset in bf16
+        if preset.malloc:
+            try:
+                malloc_env(preset.malloc)
+            except FileNotFoundError as err:
+                print(f"{name}: skipped, {err}", flush=True)
+                continue
         torch.manual_seed(0)
         dev = torch.device(device)
         model = ProIn(**preset.net).to(dev)
@@ -277,7 +289,8 @@ def main() -> None:
           f"mmap threshold {f'{args.mallopt_mb} MB' if mallopt else 'glibc default'}, {'real' if args.real else 'random'} scenes "
           "(median; best iteration in brackets)"
           "; 'bf16': autocast; 'bf16 matmul': float32 with torch.set_float32_matmul_precision('medium');"
-          " 'lean': glibc tunables (bench/README.md)")
+          " 'lean': all stages recomputed with jemalloc preloaded, 'lean, glibc': with glibc tunables"
+          " (bench/README.md)")
     print(f"| preset | train scenes/s | train peak RSS MB | b1 p50 ms | b1 p90 ms | b{args.batch} ms | params |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:

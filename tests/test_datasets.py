@@ -277,21 +277,6 @@ def test_datamodule(av2_tmp: Path) -> None:
     assert next(iter(dm.predict_dataloader()))["agent"].y_valid.any().item() is False
 
 
-def test_keep_freed_memory_leaves_a_users_glibc_setting(monkeypatch: pytest.MonkeyPatch) -> None:
-    import platform
-
-    from proin_pyg.memory import keep_freed_memory
-
-    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "131072")
-    assert keep_freed_memory() is False
-    monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_")
-    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=1048576")
-    assert keep_freed_memory() is False
-    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")  # no threshold: ours applies
-    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
-        assert keep_freed_memory(256 << 20) is True
-
-
 def test_datamodule_worker_loader(av2_tmp: Path) -> None:
     dm = ScenarioDataModule(dataset_class="av2", root=str(av2_tmp), batch_size=2, num_workers=1,
                             train_split=None, test_split=None)

@@ -3,7 +3,8 @@
 ``proin fit|validate|test|predict -c conf/<name>.yaml`` run Lightning; the model and the data are
 chosen in the YAML by ``class_path``. ``proin synth ...`` generates scenarios in the official
 formats, ``proin plot ...`` draws predictions and attention maps of a checkpoint, ``proin forecast ...``
-predicts raw scenario files (AV1 CSV + maps, AV2 folder) with a checkpoint.
+predicts raw scenario files (AV1 CSV + maps, AV2 folder) with a checkpoint, ``proin malloc
+jemalloc|tcmalloc`` prints the environment that runs a command with that allocator.
 """
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "synth": ("proin_pyg.data.synthetic.cli", "main_synth"),
     "plot": ("proin_pyg.plot_cli", "main_plot"),
     "forecast": ("proin_pyg.forecast", "main_forecast"),
+    "malloc": ("proin_pyg.memory", "main_malloc"),
 }
 
 

@@ -1,11 +1,48 @@
-"""glibc allocator tuning for processes that allocate large, short-lived tensors."""
+"""Allocator tuning for processes that allocate large, short-lived tensors.
+
+Two levers, both measured in bench/README.md ("Memory at speed"):
+
+- :func:`keep_freed_memory` (``proin fit`` calls it): glibc keeps freed blocks for reuse instead
+  of unmapping them, so big tensors are not page-faulted in again on every step. Fast, but glibc's
+  heap fragments and the resident set grows to about twice the live tensors.
+- jemalloc or tcmalloc preloaded (``env $(proin malloc jemalloc) proin fit ...``): just as fast
+  and about 1.5 GB smaller for AV1 batch 32 (size-class allocators do not fragment the way
+  glibc's heap does). :func:`malloc_env` gives the environment; the libraries are system packages
+  (Debian/Ubuntu ``libjemalloc2`` / ``libtcmalloc-minimal4``, conda-forge ``jemalloc`` /
+  ``gperftools``), not Python ones, and must be loaded at process start.
+"""
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
 import os
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+
+#: allocator -> (library names for ``ctypes.util.find_library``, file name globs, environment)
+MALLOC_LIBRARIES: dict[str, tuple[tuple[str, ...], tuple[str, ...], dict[str, str]]] = {
+    # decay off: freed pages stay for reuse (jemalloc's default purging re-faults them: half speed)
+    "jemalloc": (("jemalloc",), ("libjemalloc.so*",),
+                 {"MALLOC_CONF": "dirty_decay_ms:-1,muzzy_decay_ms:-1"}),
+    "tcmalloc": (("tcmalloc_minimal", "tcmalloc"), ("libtcmalloc_minimal.so*", "libtcmalloc.so*"), {}),
+}
+
+
+def malloc_in_use() -> str:
+    """Which allocator serves ``malloc`` in this process: ``"jemalloc"``, ``"tcmalloc"``,
+    ``"glibc"`` or ``"unknown"`` (told apart by the symbols each one exports)."""
+    try:
+        lib = ctypes.CDLL(None)
+    except OSError:
+        return "unknown"
+    if hasattr(lib, "mallctl"):
+        return "jemalloc"
+    if hasattr(lib, "tc_malloc"):
+        return "tcmalloc"
+    return "glibc" if hasattr(lib, "gnu_get_libc_version") else "unknown"
 
 
 def keep_freed_memory(threshold: int = 1 << 30) -> bool:
@@ -15,16 +52,85 @@ def keep_freed_memory(threshold: int = 1 << 30) -> bool:
     scenes); glibc serves those with mmap by default and unmaps them on free, so each one is
     page-faulted in again on every use, which costs about as much as the operation itself.
     Raising the mmap threshold (and the trim threshold to twice it) keeps that memory reused; the
-    price is a higher resident set. Returns False, changing nothing, where ``mallopt`` is missing
-    or where the user set glibc's mmap threshold: the ``MALLOC_MMAP_THRESHOLD_`` environment
-    variable (``MALLOC_MMAP_THRESHOLD_=131072`` restores glibc's default behaviour) or
-    ``glibc.malloc.mmap_threshold`` in ``GLIBC_TUNABLES`` (the lean recipe of docs/choices.md).
+    price is a higher resident set. Returns False, changing nothing, where glibc's malloc is not the
+    allocator (jemalloc or tcmalloc preloaded: they reuse freed memory themselves), where
+    ``mallopt`` is missing, or where the user set glibc's mmap threshold: the
+    ``MALLOC_MMAP_THRESHOLD_`` environment variable (``MALLOC_MMAP_THRESHOLD_=131072`` restores
+    glibc's default behaviour) or ``glibc.malloc.mmap_threshold`` in ``GLIBC_TUNABLES``.
     """
     if "MALLOC_MMAP_THRESHOLD_" in os.environ or \
             "glibc.malloc.mmap_threshold" in os.environ.get("GLIBC_TUNABLES", ""):
+        return False
+    if malloc_in_use() != "glibc":
         return False
     try:
         mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
     except (OSError, AttributeError):
         return False
     return bool(mallopt(M_MMAP_THRESHOLD, threshold)) and bool(mallopt(M_TRIM_THRESHOLD, 2 * threshold))
+
+
+def _search_dirs() -> list[Path]:
+    """Environment prefixes first (conda-forge / a venv's lib), then the system library folders."""
+    dirs = [Path(os.environ[v]) / "lib" for v in ("CONDA_PREFIX", "VIRTUAL_ENV") if v in os.environ]
+    dirs += [Path(sys.prefix) / "lib", Path.home() / ".local" / "lib"]
+    for base in ("/usr/local/lib", "/usr/lib", "/lib", "/usr/lib64", "/lib64"):
+        dirs += [Path(base)] + sorted(Path(base).glob("*-linux-gnu"))
+    return dirs
+
+
+def find_malloc_library(name: str) -> Optional[str]:
+    """The shared library of allocator ``name`` (``"jemalloc"`` or ``"tcmalloc"``) for
+    ``LD_PRELOAD``: a path found in the environment's or the system's library folders, else the
+    name the dynamic loader resolves (``ctypes.util.find_library``); None when not installed."""
+    if name not in MALLOC_LIBRARIES:
+        raise ValueError(f"unknown allocator {name!r}; choose from {sorted(MALLOC_LIBRARIES)}")
+    names, globs, _ = MALLOC_LIBRARIES[name]
+    for folder in _search_dirs():
+        for pattern in globs:
+            hits = sorted(p for p in folder.glob(pattern) if "debug" not in p.name) if folder.is_dir() else []
+            if hits:
+                return str(hits[0])
+    for lib in names:
+        found = ctypes.util.find_library(lib)
+        if found:
+            return found
+    return None
+
+
+def malloc_env(name: str, environ: Optional[dict[str, str]] = None) -> dict[str, str]:
+    """The environment variables that make a new process use allocator ``name``: ``LD_PRELOAD``
+    (the library in front of any already preloaded) and its settings (jemalloc: ``MALLOC_CONF``).
+
+    Raises:
+        FileNotFoundError: the library is not installed (the message says how to install it).
+    """
+    path = find_malloc_library(name)
+    if path is None:
+        pkg = {"jemalloc": "libjemalloc2", "tcmalloc": "libtcmalloc-minimal4"}[name]
+        conda = {"jemalloc": "jemalloc", "tcmalloc": "gperftools"}[name]
+        raise FileNotFoundError(f"{name} is not installed: `apt install {pkg}` (Debian/Ubuntu) or "
+                                f"`conda install -c conda-forge {conda}`")
+    env = os.environ if environ is None else environ
+    preload = [path] + [p for p in env.get("LD_PRELOAD", "").split(":") if p and p != path]
+    return {"LD_PRELOAD": ":".join(preload), **MALLOC_LIBRARIES[name][2]}
+
+
+def main_malloc(argv: Sequence[str]) -> int:
+    """``proin malloc jemalloc|tcmalloc``: print ``NAME=value`` lines for ``env $(...) command``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        prog="proin malloc",
+        description="Print the environment that runs a command with jemalloc or tcmalloc, e.g. "
+                    "`env $(proin malloc jemalloc) proin fit -c conf/av1.yaml -c conf/lean.yaml`.")
+    ap.add_argument("allocator", choices=sorted(MALLOC_LIBRARIES))
+    args = ap.parse_args(list(argv))
+    try:
+        env = malloc_env(args.allocator)
+    except FileNotFoundError as err:
+        print(f"proin malloc: {err}", file=sys.stderr)
+        return 1
+    for key, value in env.items():
+        print(f"{key}={value}")
+    return 0

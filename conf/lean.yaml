@@ -1,0 +1,12 @@
+# Memory-lean training, added to a dataset config:
+#   env $(proin malloc jemalloc) lightning fit -c conf/av1.yaml -c conf/lean.yaml
+# Every interaction stage recomputes its per-edge activations in the backward pass in ranges of
+# chunk_edges edges (activation checkpointing: same values and gradients, ~10 % more compute).
+# With jemalloc or tcmalloc preloaded (`proin malloc`, docs/choices.md) AV1 batch 32 trains on a
+# 2-core CPU at ~2x LaneGCN's speed in ~1.9 GB (bench/README.md); with glibc's malloc, ~3.5 GB.
+model:
+  init_args:
+    model:
+      init_args:
+        checkpoint_stages: [a2l, m2a_e, a2a, m2a_s, m2a_m]
+        chunk_edges: 32768

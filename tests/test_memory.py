@@ -1,0 +1,88 @@
+"""Allocator helpers (proin_pyg.memory), `proin malloc` and the lean config overlay."""
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from proin_pyg import memory
+from proin_pyg.memory import find_malloc_library, keep_freed_memory, main_malloc, malloc_env, malloc_in_use
+
+REPO = Path(__file__).resolve().parents[1]
+GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+
+
+def test_keep_freed_memory_leaves_a_users_glibc_setting(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "131072")
+    assert keep_freed_memory() is False
+    monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=1048576")
+    assert keep_freed_memory() is False
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")  # no threshold: ours applies
+    if GLIBC:
+        assert keep_freed_memory(256 << 20) is True
+    monkeypatch.setattr(memory, "malloc_in_use", lambda: "jemalloc")  # another allocator: hands off
+    assert keep_freed_memory(256 << 20) is False
+
+
+@pytest.mark.skipif(not GLIBC, reason="glibc's malloc only on glibc Linux")
+def test_malloc_in_use_is_glibc_without_a_preload() -> None:
+    assert malloc_in_use() == "glibc"
+
+
+def test_malloc_env_puts_the_library_first_and_sets_jemalloc_decay(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(memory, "find_malloc_library", lambda name: f"/opt/lib/lib{name}.so")
+    env = malloc_env("jemalloc", {"LD_PRELOAD": "/x/libfoo.so:/opt/lib/libjemalloc.so"})
+    assert env["LD_PRELOAD"] == "/opt/lib/libjemalloc.so:/x/libfoo.so"  # first, not twice
+    assert env["MALLOC_CONF"] == "dirty_decay_ms:-1,muzzy_decay_ms:-1"
+    assert malloc_env("tcmalloc", {}) == {"LD_PRELOAD": "/opt/lib/libtcmalloc.so"}
+
+
+def test_missing_allocator_gives_an_install_hint(monkeypatch: pytest.MonkeyPatch,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr(memory, "find_malloc_library", lambda name: None)
+    with pytest.raises(FileNotFoundError, match="apt install libtcmalloc-minimal4"):
+        malloc_env("tcmalloc")
+    assert main_malloc(["jemalloc"]) == 1
+    assert "apt install libjemalloc2" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown allocator"):
+        find_malloc_library("hoard")
+
+
+def test_proin_malloc_prints_assignments(monkeypatch: pytest.MonkeyPatch,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr(memory, "find_malloc_library", lambda name: "/opt/lib/libjemalloc.so.2")
+    monkeypatch.delenv("LD_PRELOAD", raising=False)
+    assert main_malloc(["jemalloc"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "LD_PRELOAD=/opt/lib/libjemalloc.so.2", "MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1"]
+
+
+@pytest.mark.parametrize("name", ["jemalloc", "tcmalloc"])
+def test_a_preloaded_allocator_is_detected_and_left_alone(name: str) -> None:
+    if not GLIBC or find_malloc_library(name) is None:
+        pytest.skip(f"{name} is not installed here")
+    code = ("import json; from proin_pyg.memory import malloc_in_use, keep_freed_memory; "
+            "print(json.dumps([malloc_in_use(), keep_freed_memory()]))")
+    out = subprocess.run([sys.executable, "-c", code], env={**__import__("os").environ, **malloc_env(name)},
+                         capture_output=True, text=True, check=True).stdout
+    assert json.loads(out) == [name, False]
+
+
+def test_lean_overlay_recomputes_every_stage_of_a_dataset_config() -> None:
+    from lightning.pytorch import LightningDataModule, LightningModule
+
+    from proin_pyg.cli import ProInCLI
+    from proin_pyg.nn.proin import STAGES
+
+    cli = ProInCLI(LightningModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
+                   run=False, auto_configure_optimizers=False,
+                   args=["-c", str(REPO / "conf" / "av1.yaml"), "-c", str(REPO / "conf" / "lean.yaml"),
+                         "--trainer.logger", "false", "--trainer.callbacks", "[]"])
+    args = cli.model.model.init_args
+    assert args["checkpoint_stages"] == list(STAGES)
+    assert args["hist_steps"] == 20 and args["zero_init_residual"] is True  # the rest of av1.yaml
