@@ -187,7 +187,7 @@ def test_shared_edge_features_match_plain():
     torch.testing.assert_close(conv(x_src, x_dst, l2m, attr, edges=edges), ref, atol=1e-5, rtol=1e-5)
 
 
-def test_softmax_stable_for_far_apart_targets():
+def test_softmax_stable_for_far_apart_targets(monkeypatch: pytest.MonkeyPatch):
     torch.manual_seed(0)
     conv = InteractionConv(4, 4, hidden=8, post="none")
     x_src, x_dst = torch.randn(6, 4), torch.randn(2, 4)
@@ -196,11 +196,17 @@ def test_softmax_stable_for_far_apart_targets():
     base = conv(x_src, x_dst, ei, ea)
     # push target 1's logits 500 below target 0's: softmax is shift invariant per target, so the
     # output must not change (a shared shift alone would underflow target 1 to 0)
-    hook = conv.phi3.lin2.register_forward_hook(
-        lambda m, i, o: o - 500.0 * (torch.arange(o.size(0))[:, None] >= 3))
+    logit_value = conv._logit_value
+    pushed = []
+
+    def push(hid, fw, biases=True):
+        logit, value = logit_value(hid, fw, biases)
+        pushed.append(True)
+        return logit - 500.0 * (torch.arange(logit.size(0))[:, None] >= 3), value
+
+    monkeypatch.setattr(conv, "_logit_value", push)
     out = conv(x_src, x_dst, ei, ea)
-    hook.remove()
-    assert torch.isfinite(out).all()
+    assert pushed and torch.isfinite(out).all()
     torch.testing.assert_close(out, base, atol=1e-5, rtol=1e-5)
 
 

@@ -252,3 +252,30 @@ def test_mode_agent_index_batches() -> None:
     batch = Batch.from_data_list(scenes)
     assert batch["mode"].agent_index.tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
     assert int(batch["lane", "to", "mode"].edge_index[1].max()) == 11
+
+
+def test_transform_fresh_equals_calling_the_transform() -> None:
+    from torch_geometric.transforms import BaseTransform, Compose
+
+    from proin_pyg.data.transforms import transform_fresh
+
+    calls: list[str] = []
+
+    class Custom(BaseTransform):  # its own __call__: called as usual
+        def __call__(self, data):
+            calls.append("call")
+            return super().__call__(data)
+
+        def forward(self, data):
+            return data
+
+    ours = [RandomFlip(p=1.0, lane_feature_names=AV1_LANE_FEATURES), InteractionGraph()]
+    expected = Compose(ours)(make_scene())
+    fresh = make_scene()
+    out = transform_fresh(Compose(ours), fresh)
+    assert out is fresh  # no copies: the loaded graph itself was transformed
+    assert_graph_equal(out, expected)
+    with_custom = Compose([*ours, Custom()])
+    assert_graph_equal(transform_fresh(with_custom, make_scene()), with_custom(make_scene()))
+    assert calls == ["call", "call"]  # a transform with its own __call__ is called as usual
+    assert_graph_equal(transform_fresh(lambda d: d, make_scene()), make_scene())  # a plain callable

@@ -32,6 +32,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 from torch_geometric.data import Dataset
 from tqdm import tqdm
@@ -41,6 +42,7 @@ from .errors import ScenarioError
 from .scene import (AV1_AGENT_TYPES, AV1_LANE_FEATURES, AV2_AGENT_TYPES, AV2_LANE_FEATURES,
                     ScenarioGraph, build_av1_scene, build_av2_scene)
 from .storage import SUFFIX, TEMP_PREFIX, atomic_write_bytes, load_scene, save_scene
+from .transforms import transform_fresh
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +192,15 @@ class ScenarioDataset(Dataset):
 
     def get(self, idx: int) -> ScenarioGraph:
         return load_scene(os.path.join(self._folder, self._names[idx] + SUFFIX), ScenarioGraph)
+
+    def __getitem__(self, idx: Any) -> Any:
+        """As PyG's: the scene (transformed) for an integer, a subset for a slice or index list;
+        the transform gets the freshly loaded graph without the defensive copies of
+        ``BaseTransform.__call__`` (:func:`~proin_pyg.data.transforms.transform_fresh`)."""
+        if isinstance(idx, (int, np.integer)) or (isinstance(idx, torch.Tensor) and idx.dim() == 0):
+            data = self.get(self.indices()[idx])
+            return data if self.transform is None else transform_fresh(self.transform, data)
+        return super().__getitem__(idx)
 
     @property
     def scenario_ids(self) -> list[str]:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 from torch_geometric.data import HeteroData
-from torch_geometric.transforms import BaseTransform
+from torch_geometric.transforms import BaseTransform, Compose
 
 LANE_TO_AGENT = ("lane", "to", "agent")
 AGENT_TO_AGENT = ("agent", "to", "agent")
@@ -40,6 +40,24 @@ LANE_TO_MODE = ("lane", "to", "mode")
 
 #: Leading geometric columns of ``data['lane'].x`` (Δx, Δy, Cx, Cy); attributes follow.
 NUM_LANE_GEOMETRY = 4
+
+
+def transform_fresh(transform: object, data: HeteroData) -> HeteroData:
+    """``transform(data)`` for a graph that nothing else holds (one just loaded from disk).
+
+    ``BaseTransform.__call__`` shallow-copies its input so that ``forward`` cannot change the
+    caller's graph; a ``Compose`` copies once more, and each copy of a scenario graph costs about
+    0.1 ms (a tenth of loading one). For a fresh graph that protection guards nothing, so a
+    ``BaseTransform`` with the default ``__call__`` gets ``forward(data)``, a ``Compose`` each of
+    its transforms in turn; anything else is called as usual.
+    """
+    if type(transform) is Compose:
+        for t in transform.transforms:
+            data = transform_fresh(t, data)
+        return data
+    if isinstance(transform, BaseTransform) and type(transform).__call__ is BaseTransform.__call__:
+        return transform.forward(data)
+    return transform(data)  # type: ignore[operator]
 
 
 def _radius_pairs(src_pos: np.ndarray, dst_pos: np.ndarray,

@@ -28,12 +28,13 @@ from .sparse import EdgeSet, spmm
 
 class _Folded(NamedTuple):
     """Weight products of the folded G: phi2's blocks times W1 / phi1.lin2, phi3.lin1 and W3
-    times phi2.lin2 ([h, *] matrices and [h] biases)."""
+    times phi2.lin2 ([h, *] matrices and [h] biases). ``dst_bias`` is phi2's first bias plus the
+    bias of the folded phi1 part, added once per target node instead of once per edge."""
 
     dst: Tensor
+    dst_bias: Tensor
     src: Tensor
     edge: Tensor
-    edge_bias: Tensor
     logit: Tensor
     logit_bias: Tensor
     value: Tensor
@@ -47,8 +48,11 @@ class InteractionConv(MessagePassing):
     concatenated parts, so the a_i W1 and m_j parts are computed once per node and gathered; only the
     phi1(Δd) part is per edge, with phi1's last Linear folded into it. phi2's last Linear is folded
     into W3 and into phi3's first Linear (g itself is never formed). The default ``fast`` path sorts
-    the edges by target and uses CSR products for scatters and gather backwards; ``fast=False`` is
-    the plain ``propagate`` + ``torch_geometric.utils.softmax`` reference.
+    the edges by target and uses CSR products for scatters and gather backwards, and adds no
+    per-channel constant per edge: the bias of the value g W3 is added after the sum (the weights
+    of each target sum to 1), and phi3's last bias only shifts every logit of a channel, which the
+    softmax ignores (it stays in the autograd graph, with its exact gradient, zero up to rounding).
+    ``fast=False`` is the plain ``propagate`` + ``torch_geometric.utils.softmax`` reference.
 
     Args:
         src_channels: source feature size S (m_j).
@@ -120,7 +124,7 @@ class InteractionConv(MessagePassing):
             target, per channel.
         """
         fw = self._folded()
-        dst_part = F.linear(x_dst, fw.dst, self.phi2.lin1.bias)  # [Nd, h]
+        dst_part = F.linear(x_dst, fw.dst, fw.dst_bias)  # [Nd, h]
         self_part = F.linear(x_dst, self.w2.weight)
         src_part = F.linear(x_src, fw.src)  # [Ns, h]
         if fast:
@@ -169,20 +173,24 @@ class InteractionConv(MessagePassing):
         w_g, b_g = self.phi2.lin2.weight, self.phi2.lin2.bias
         l1 = self.phi3.lin1
         return _Folded(
-            dst=w[:, :h] @ self.w1.weight, src=w[:, h:h + s],
-            edge=w_e @ self.phi1.lin2.weight, edge_bias=w_e @ self.phi1.lin2.bias,
+            dst=w[:, :h] @ self.w1.weight, dst_bias=self.phi2.lin1.bias + w_e @ self.phi1.lin2.bias,
+            src=w[:, h:h + s], edge=w_e @ self.phi1.lin2.weight,
             logit=l1.weight @ w_g, logit_bias=l1.weight @ b_g + l1.bias,
             value=self.w3.weight @ w_g, value_bias=self.w3.weight @ b_g)
 
     def _edge_part(self, edge_attr: Tensor, fw: _Folded) -> Tensor:
-        """phi1(Δd) times phi2's Δd block, with phi1's last Linear folded in: [E, h]."""
-        return F.linear(self.phi1.hidden(edge_attr), fw.edge, fw.edge_bias)
+        """phi1(Δd) times phi2's Δd block, with phi1's last Linear folded in (its bias is in
+        ``fw.dst_bias``): [E, h]."""
+        return F.linear(self.phi1.hidden(edge_attr), fw.edge)
 
-    def _logit_value(self, hid: Tensor, fw: _Folded) -> tuple[Tensor, Tensor]:
-        """From phi2's hidden activation [E, h]: (phi3(g), g W3) with g = phi2.lin2(hid) folded."""
+    def _logit_value(self, hid: Tensor, fw: _Folded, biases: bool = True) -> tuple[Tensor, Tensor]:
+        """From phi2's hidden activation [E, h]: (phi3(g), g W3) with g = phi2.lin2(hid) folded;
+        ``biases=False`` leaves out the two per-channel constants (phi3's last bias and the value
+        bias; see the class docstring)."""
         z = F.linear(hid, fw.logit, fw.logit_bias)
-        value = F.linear(hid, fw.value, fw.value_bias)
-        return self.phi3.lin2(F.relu_(self.phi3.norm(z))), value
+        value = F.linear(hid, fw.value, fw.value_bias if biases else None)
+        lin2 = self.phi3.lin2
+        return F.linear(F.relu_(self.phi3.norm(z)), lin2.weight, lin2.bias if biases else None), value
 
     def _fast(self, src_part: Tensor, dst_part: Tensor, attr: Tensor, edges: EdgeSet, fw: _Folded,
               return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
@@ -225,18 +233,25 @@ class InteractionConv(MessagePassing):
         if edges.group_op is not None:
             edge_part = spmm(edges.group_op, edge_part)
         pre = edges.gather_dst(dst_part).add_(edges.gather_src(src_part)).add_(edge_part)
-        logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)), fw)
+        logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)), fw, biases=False)
         # Any per-(target, channel) shift leaves the softmax (and its gradient) unchanged. Shift by
         # the per-channel max over all edges (one cheap pass); only if some target's logits lie so
         # far below it that its sum of exps drops under 1e-20, redo with the exact per-target max.
+        # phi3's last bias is such a shift: it enters as value 0 (bias - bias.detach()), so it
+        # keeps its (vanishing) gradient without a pass over the edges.
+        b = self.phi3.lin2.bias
         with torch.no_grad():
             shift = logit.amax(0, keepdim=True) if logit.size(0) else logit.new_zeros(1, logit.size(1))
-        e = torch.exp(logit - shift)
+        e = torch.exp(logit - (shift - (b - b.detach())))
         den = edges.scatter_sum(e)  # [Nd, h]; 0 only for targets without edges
-        if bool((den[edges.ptr[1:] > edges.ptr[:-1]] < 1e-20).any()):
-            e = torch.exp(logit - edges.segment_max(logit).index_select(0, edges.dst))
+        has_edges = edges.ptr[1:] > edges.ptr[:-1]
+        if bool((den[has_edges] < 1e-20).any()):
+            shift = edges.segment_max(logit).index_select(0, edges.dst)
+            e = torch.exp(logit - (shift - (b - b.detach())))
             den = edges.scatter_sum(e)
-        out = edges.scatter_sum(e * value) / den.clamp_min(1e-30)
+        # Σ_j alpha_ij (v_ij + b_v) = Σ_j alpha_ij v_ij + b_v on targets with edges
+        out = torch.addcmul(edges.scatter_sum(e * value) / den.clamp_min(1e-30),
+                            has_edges.unsqueeze(1).to(den.dtype), fw.value_bias)
         alpha = None
         if return_attention:
             alpha = edges.unsort((e / den.index_select(0, edges.dst)).detach())
