@@ -11,7 +11,7 @@ from torch_geometric.utils import scatter, softmax
 from graphs import random_scene
 from proin_pyg.nn import InteractionConv, LaneConv, ProIn, ProInOutput
 from proin_pyg.nn.laneconv import lane_relations, stack_relations
-from proin_pyg.nn.sparse import EdgeSet
+from proin_pyg.nn.sparse import EdgeSet, SparseOp
 
 HID = 32
 
@@ -228,9 +228,26 @@ def test_fast_paths_match_reference_gradients():
     lane = LaneConv(8, len(rels)).double()
     x = torch.randn(15, 8, dtype=torch.double, requires_grad=True)
     idx = stack_relations({r: torch.randint(0, 15, (2, 20)) for r in rels}, rels, 15)
-    ga = torch.autograd.grad(lane(x, idx).square().sum(), x)[0]
-    gb = torch.autograd.grad(lane(x, idx, fast=False).square().sum(), x)[0]
-    torch.testing.assert_close(ga, gb)
+    ga = torch.autograd.grad(lane(x, idx).square().sum(), [x, *lane.parameters()])
+    gb = torch.autograd.grad(lane(x, idx, fast=False).square().sum(), [x, *lane.parameters()])
+    for a, b in zip(ga, gb):
+        torch.testing.assert_close(a, b)
+
+
+def test_sparse_rows_transpose_equals_dense_product():
+    # M [3, 5]: M^T rows hold 0 (row 3), 1 (rows 0, 2, 4) or 2+ entries (row 1: three, one repeated)
+    row = torch.tensor([0, 1, 2, 0, 1, 1, 2])
+    col = torch.tensor([1, 1, 0, 4, 2, 1, 1])
+    dense = torch.zeros(3, 5)
+    dense.index_put_((row, col), torch.ones(7), accumulate=True)
+    g = torch.randn(3, 4)
+    for flag in (True, False):
+        op = SparseOp(row, col, (3, 5), sparse_rows_t=flag)
+        torch.testing.assert_close(op.apply_t(g), dense.t() @ g)
+        torch.testing.assert_close(op.apply(torch.ones(5, 2)), dense @ torch.ones(5, 2))
+    out = SparseOp(row, col, (3, 5), sparse_rows_t=True).apply_t(g.bfloat16())
+    assert out.dtype == torch.float32  # half input summed in float32
+    torch.testing.assert_close(out, dense.t() @ g.bfloat16().float())
 
 
 def test_interaction_post_block_residual():

@@ -46,18 +46,25 @@ class SparseOp:
     """A linear map y = M x with M a 0/1 matrix given by (row, col) pairs, and its transpose.
 
     A side with a ``*_index`` set is a row selection (x[index]) and runs as index_select; the other
-    side is a CSR sparse x dense product, built on first use and cached per dtype.
+    side is a CSR sparse x dense product, built on first use and cached per dtype. With
+    ``sparse_rows_t`` (a transpose whose rows hold at most one entry, nearly all of them, as the
+    lane relations' M^T: one row per (lane, relation)) the transpose runs as one row selection plus a
+    sum of the few extra entries (:meth:`_gather_t`): a CSR product with that many output rows
+    spends most of its time zero-filling and copying its output.
     """
 
     def __init__(self, row: Tensor, col: Tensor, shape: tuple[int, int],
                  gather_index: Optional[Tensor] = None,
                  gather_index_t: Optional[Tensor] = None,
                  csr: Optional[tuple[Tensor, Tensor]] = None,
-                 csr_t: Optional[tuple[Tensor, Tensor]] = None) -> None:
+                 csr_t: Optional[tuple[Tensor, Tensor]] = None,
+                 sparse_rows_t: bool = False) -> None:
         self.row, self.col, self.shape = row, col, shape
         self.gather_index, self.gather_index_t = gather_index, gather_index_t
         self._struct = {False: csr, True: csr_t}  # known (crow, col) structures
         self._cache: dict[Any, Tensor] = {}
+        self.sparse_rows_t = sparse_rows_t
+        self._plan_t: Optional[tuple[Tensor, Tensor, Tensor]] = None
 
     def _get(self, transpose: bool, dtype: torch.dtype) -> Tensor:
         key = (transpose, dtype)
@@ -81,7 +88,28 @@ class SparseOp:
         """M^T g: [shape[0], C] -> [shape[1], C]."""
         if self.gather_index_t is not None:
             return g.index_select(0, self.gather_index_t)
+        if self.sparse_rows_t:
+            return self._gather_t(g)
         return self._product(True, g)
+
+    def _gather_t(self, g: Tensor) -> Tensor:
+        """M^T g as (g with a zero row appended)[first] + the rows' further entries, summed in."""
+        if self._plan_t is None:
+            n = self.shape[1]
+            order = _argsort(self.col)
+            col, row = (self.col, self.row) if order is None else (self.col[order], self.row[order])
+            is_first = torch.ones_like(col, dtype=torch.bool)
+            is_first[1:] = col[1:] != col[:-1]
+            first = torch.full((n,), self.shape[0], dtype=torch.long, device=col.device)
+            first[col[is_first]] = row[is_first]  # rows without entries read the zero row
+            self._plan_t = (first, col[~is_first], row[~is_first])
+        first, extra_at, extra_from = self._plan_t
+        if g.dtype in (torch.float16, torch.bfloat16):
+            g = g.float()  # summed in float32, as in _product
+        out = torch.cat([g, g.new_zeros(1, g.size(1))]).index_select(0, first)
+        if extra_at.numel():
+            out.index_add_(0, extra_at, g.index_select(0, extra_from))
+        return out
 
     def _product(self, transpose: bool, x: Tensor) -> Tensor:
         """CSR x dense. Half-precision input (bfloat16 autocast) is summed in float32: CPU has no
@@ -248,7 +276,8 @@ class LaneAdjacency:
     def __init__(self, stacked_index: Tensor, num_lanes: int, num_relations: int) -> None:
         r = num_relations
         target, rel = stacked_index[1] // r, stacked_index[1] % r
-        self.op = SparseOp(target, stacked_index[0] * r + rel, (num_lanes, num_lanes * r))
+        self.op = SparseOp(target, stacked_index[0] * r + rel, (num_lanes, num_lanes * r),
+                           sparse_rows_t=True)
 
     def propagate(self, z: Tensor) -> Tensor:
         """[L*R, C] per-(source lane, relation) features -> [L, C] sums per target lane."""
