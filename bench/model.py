@@ -146,10 +146,11 @@ def bench_train(model: ProIn, batch: HeteroData, iters: int, amp: bool = False) 
 @torch.inference_mode()  # as `lightning predict` / `test` and `proin forecast` run the network
 def bench_infer(model: ProIn, data: list[HeteroData], batch: HeteroData, iters: int, amp: bool = False
                 ) -> tuple[float, float, float, float]:
-    """(batch-1 p50 ms, batch-1 p90 ms, batch-1 best ms, batch-32 median ms)."""
+    """(batch-1 p50 ms, batch-1 p90 ms, batch-1 best ms, batch-32 median ms); batch 1 runs every
+    scene at least twice (after two warm-up calls)."""
     model.eval()
     single = []
-    for i in range(max(iters * 4, 20) + 2):
+    for i in range(max(iters * 4, 2 * len(data)) + 2):
         t0 = _now()
         with _autocast(amp, batch["agent"].x.device):
             model(data[i % len(data)])

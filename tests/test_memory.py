@@ -86,3 +86,17 @@ def test_lean_overlay_recomputes_every_stage_of_a_dataset_config() -> None:
     args = cli.model.model.init_args
     assert args["checkpoint_stages"] == list(STAGES)
     assert args["hist_steps"] == 20 and args["zero_init_residual"] is True  # the rest of av1.yaml
+
+
+def test_allocator_hint_only_where_it_helps(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("LD_PRELOAD", raising=False)
+    monkeypatch.setattr(memory, "malloc_in_use", lambda: "glibc")
+    monkeypatch.setattr(memory, "find_malloc_library", lambda name: "/opt/lib/libtcmalloc.so" if name == "tcmalloc" else None)
+    assert "env $(proin malloc tcmalloc) proin fit" in memory.allocator_hint()
+    monkeypatch.setenv("LD_PRELOAD", "/x/libother.so")  # the user chose already
+    assert memory.allocator_hint() is None
+    monkeypatch.delenv("LD_PRELOAD")
+    monkeypatch.setattr(memory, "find_malloc_library", lambda name: None)  # nothing installed
+    assert memory.allocator_hint() is None
+    monkeypatch.setattr(memory, "malloc_in_use", lambda: "jemalloc")
+    assert memory.allocator_hint() is None

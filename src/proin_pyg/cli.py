@@ -54,9 +54,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if args and args[0] in TOOLS:
         return run_tool(args[0], args[1:])
-    from proin_pyg.memory import keep_freed_memory
+    from proin_pyg.memory import allocator_hint, keep_freed_memory
 
     keep_freed_memory()  # batches allocate big tensors: reuse freed memory instead of re-faulting it
+    hint = allocator_hint() if args[:1] == ["fit"] else None
+    if hint:
+        print(hint, file=sys.stderr)
     ProInCLI(
         LightningModule,
         LightningDataModule,

@@ -116,6 +116,18 @@ def malloc_env(name: str, environ: Optional[dict[str, str]] = None) -> dict[str,
     return {"LD_PRELOAD": ":".join(preload), **MALLOC_LIBRARIES[name][2]}
 
 
+def allocator_hint() -> Optional[str]:
+    """A one-line tip for a training run on glibc's malloc where jemalloc or tcmalloc is installed
+    (None otherwise, or when the user already chose an allocator through ``LD_PRELOAD``)."""
+    if malloc_in_use() != "glibc" or os.environ.get("LD_PRELOAD"):
+        return None
+    for name in MALLOC_LIBRARIES:
+        if find_malloc_library(name):
+            return (f"tip: {name} is installed; `env $(proin malloc {name}) proin fit ...` trains in about "
+                    "half the memory at the same speed (docs/choices.md, 'lean CPU training')")
+    return None
+
+
 def main_malloc(argv: Sequence[str]) -> int:
     """``proin malloc jemalloc|tcmalloc``: print ``NAME=value`` lines for ``env $(...) command``."""
     import argparse
