@@ -35,6 +35,10 @@ from proin_pyg.nn.proin import STAGES  # noqa: E402
 
 AV1_NET = dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4])
 AV1_SCENE = dict(num_agents=17, num_lanes=1100, hist=20, fut=30, lane_attr_dim=4, dilations=(1, 2, 4))
+AV2_NET = dict(hist_steps=50, future_steps=60, lane_attr_dim=34, dilations=[1, 2, 4, 8], num_agent_types=10,
+               m2a_layers=2)
+AV2_SCENE = dict(num_agents=40, num_lanes=500, hist=50, fut=60, lane_attr_dim=34, dilations=(1, 2, 4, 8),
+                 num_agent_types=10)
 
 
 def lean_env(mmap_threshold_mb: int) -> dict[str, str]:
@@ -57,10 +61,8 @@ class Preset:
 RECOMPUTE = {**AV1_NET, "checkpoint_stages": list(STAGES)}
 PRESETS: dict[str, Preset] = {
     "AV1 full": Preset(AV1_NET, AV1_SCENE),
-    "AV2 full": Preset(dict(hist_steps=50, future_steps=60, lane_attr_dim=34, dilations=[1, 2, 4, 8],
-                            num_agent_types=10, m2a_layers=2),
-                       dict(num_agents=40, num_lanes=500, hist=50, fut=60, lane_attr_dim=34,
-                            dilations=(1, 2, 4, 8), num_agent_types=10)),
+    "AV2 full": Preset(AV2_NET, AV2_SCENE),
+    "AV2 full, lean": Preset({**AV2_NET, "checkpoint_stages": list(STAGES)}, AV2_SCENE, malloc="jemalloc"),
     "AV1 full, jemalloc": Preset(AV1_NET, AV1_SCENE, malloc="jemalloc"),
     "AV1 full, recompute": Preset(RECOMPUTE, AV1_SCENE),
     "AV1 full, lean": Preset(RECOMPUTE, AV1_SCENE, malloc="jemalloc"),
