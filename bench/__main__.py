@@ -27,13 +27,13 @@ def rows_for(data_rows: list[dict], model_rows: list[dict]) -> list[tuple[str, f
     d = {r["dataset"]: r for r in data_rows}
     m = {r["name"]: r for r in model_rows}
     out = [
-        ("AV1 processing, scenes/s per process (1 worker, map parse and pool start included)",
+        ("AV1 processing, scenes/s per process (1 worker, map parse and pool start included, fastest of 3 runs)",
          d["av1"]["e2e1"], 11.5, "higher", ">= 10x"),
         ("AV1 processing, scenes/s per process (1 worker, steady)", d["av1"]["steady1"], 11.5, "higher", ">= 10x"),
         ("AV1 processing, scenes/s per process (2 workers, steady)", d["av1"]["steady2"], 11.5, "higher", ">= 10x"),
         ("AV1 processing peak RSS per worker, MB", d["av1"]["rss1"], 700.0, "lower", "<= 1024 MB"),
         ("AV1 bytes per processed scene, KB", d["av1"]["bytes_mean"] / 1e3, 192.0, "lower", "<= 50 KB"),
-        ("AV2 processing, scenes/s per process (1 worker, pool start included)", d["av2"]["e2e1"], 27.2,
+        ("AV2 processing, scenes/s per process (1 worker, pool start included, fastest of 3 runs)", d["av2"]["e2e1"], 27.2,
          "higher", ">= 5x"),
         ("AV2 processing, scenes/s per process (1 worker, steady)", d["av2"]["steady1"], 27.2, "higher", ">= 5x"),
         ("AV2 processing, scenes/s per process (2 workers, steady)", d["av2"]["steady2"], 27.2, "higher", ">= 5x"),
@@ -78,7 +78,10 @@ def main() -> None:
         ratio_s = "" if math.isnan(ratio) else f"{ratio:.1f}x {'faster' if better == 'higher' else 'smaller'}"
         ref_s = "" if math.isnan(ref) else f"{ref:g}"
         print(f"| {figure} | {ours:.1f} | {ref_s} | {ratio_s} | {target} |")
-    print("\nreferences: LaneGCN (AV1 processing, training, inference, 700 MB city map), QCNet (AV2 "
+    for r in data_rows:
+        print(f"\n{r['dataset'].upper()} processing, 1 worker, e2e scenes/s of each run: "
+              f"{', '.join(f'{x:.1f}' for x in r['e2e1_all'])}", end="")
+    print("\n\nreferences: LaneGCN (AV1 processing, training, inference, 700 MB city map), QCNet (AV2 "
           "processing), HiVT/QCNet (192 KB per scene); 2-core CPU, 2 threads, torch 2.13 CPU")
 
 

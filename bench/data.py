@@ -7,8 +7,9 @@ through the DataLoader of ScenarioDataModule (load + InteractionGraph + collate_
 in-process = one worker). The scene sets are repeated (``--repeat``) for stable timings.
 
 Processing columns: ``e2e`` = scenes / wall / workers (pool start and map parsing included);
-``steady`` = 1 / median per-scene time (build + save, once the map is cached). Loading: the best
-and the median of ``--epochs`` passes, scenes/s.
+``steady`` = 1 / median per-scene time (build + save, once the map is cached); with 1 worker the
+fastest of 3 fresh runs (all three are printed), with 2 workers one run. Loading: the best and the
+median of ``--epochs`` passes, scenes/s.
 
 Usage: python bench/data.py [--repeat 20] [--data ../shared/data]
 """
@@ -125,7 +126,7 @@ def main() -> None:
     print_table(collect(args.data, args.repeat, args.epochs))
 
 
-def collect(data: Path, repeat: int, epochs: int) -> list[dict]:
+def collect(data: Path, repeat: int, epochs: int, passes: int = 3) -> list[dict]:
     """One row per dataset (av1, av2) with processing, memory, size and loading figures."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -135,10 +136,14 @@ def collect(data: Path, repeat: int, epochs: int) -> list[dict]:
             map_dir = data / "argoverse1" / "map_files" if kind == "av1" else None
             row: dict = {"dataset": kind}
             for workers in (1, 2):
-                stats = run_processing(kind, root, workers, map_dir)
+                # 1 worker: the fastest of ``passes`` fresh runs (as for loading, other work on the
+                # machine only ever slows a run down); 2 workers: one run
+                runs = [run_processing(kind, root, workers, map_dir) for _ in range(passes if workers == 1 else 1)]
+                stats = min(runs, key=lambda st: st["wall"])
                 row[f"e2e{workers}"] = stats["n"] / stats["wall"] / workers
+                row[f"e2e{workers}_all"] = [st["n"] / st["wall"] / workers for st in runs]
                 row[f"steady{workers}"] = 1.0 / stats["median"]
-                row[f"rss{workers}"] = stats["rss_mb"]
+                row[f"rss{workers}"] = max(st["rss_mb"] for st in runs)
                 row.update(n=stats["n"], bytes_mean=stats["bytes_mean"], bytes_max=stats["bytes_max"])
             row["load_best"], row["load_median"] = loading_rate(kind, root, map_dir, epochs)
             rows.append(row)
@@ -155,6 +160,8 @@ def print_table(rows: list[dict]) -> None:
               f"{'':17s}| {r['e2e2']:7.1f} / {r['steady2']:7.1f}{'':6s}| "
               f"{r['rss1']:8.0f}, {r['rss2']:6.0f}{'':13s}| {r['bytes_mean']:9.0f} ({r['bytes_max']:6d})"
               f"{'':7s}| {r['load_best']:7.0f} ({r['load_median']:5.0f})")
+    for r in rows:
+        print(f"{r['dataset']}: 1-worker e2e of each run: {', '.join(f'{x:.1f}' for x in r['e2e1_all'])}")
     print("reference: LaneGCN 11.5 scenes/s, QCNet (AV2) 27.2 scenes/s processing; "
           "targets >= 115 (AV1) / >= 136 (AV2) per process, loading >= 1000 per worker")
 

@@ -242,7 +242,7 @@ class InteractionConv(MessagePassing):
         b = self.phi3.lin2.bias
         with torch.no_grad():
             shift = logit.amax(0, keepdim=True) if logit.size(0) else logit.new_zeros(1, logit.size(1))
-        e = torch.exp(logit - (shift - (b - b.detach())))
+        e = (logit - (shift - (b - b.detach()))).exp_()  # exp in place: one [E, h] buffer less
         den = edges.scatter_sum(e)  # [Nd, h]; 0 only for targets without edges
         has_edges = edges.ptr[1:] > edges.ptr[:-1]
         if bool((den[has_edges] < 1e-20).any()):
@@ -250,7 +250,8 @@ class InteractionConv(MessagePassing):
             e = torch.exp(logit - (shift - (b - b.detach())))
             den = edges.scatter_sum(e)
         # Σ_j alpha_ij (v_ij + b_v) = Σ_j alpha_ij v_ij + b_v on targets with edges
-        out = torch.addcmul(edges.scatter_sum(e * value) / den.clamp_min(1e-30),
+        weighted = value.mul_(e) if not torch.is_grad_enabled() else e * value  # in place: inference
+        out = torch.addcmul(edges.scatter_sum(weighted) / den.clamp_min(1e-30),
                             has_edges.unsqueeze(1).to(den.dtype), fw.value_bias)
         alpha = None
         if return_attention:
