@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -68,7 +69,7 @@ def test_a_preloaded_allocator_is_detected_and_left_alone(name: str) -> None:
         pytest.skip(f"{name} is not installed here")
     code = ("import json; from proin_pyg.memory import malloc_in_use, keep_freed_memory; "
             "print(json.dumps([malloc_in_use(), keep_freed_memory()]))")
-    out = subprocess.run([sys.executable, "-c", code], env={**__import__("os").environ, **malloc_env(name)},
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, **malloc_env(name)},
                          capture_output=True, text=True, check=True).stdout
     assert json.loads(out) == [name, False]
 

@@ -18,16 +18,24 @@ import ctypes.util
 import os
 import sys
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 
-#: allocator -> (library names for ``ctypes.util.find_library``, file name globs, environment)
-MALLOC_LIBRARIES: dict[str, tuple[tuple[str, ...], tuple[str, ...], dict[str, str]]] = {
+class _Allocator(NamedTuple):
+    names: tuple[str, ...]  # for ``ctypes.util.find_library``
+    globs: tuple[str, ...]  # file names in the library folders
+    env: dict[str, str]  # settings besides LD_PRELOAD
+    apt: str  # Debian/Ubuntu package
+    conda: str  # conda-forge package
+
+
+MALLOC_LIBRARIES: dict[str, _Allocator] = {
     # decay off: freed pages stay for reuse (jemalloc's default purging re-faults them: half speed)
-    "jemalloc": (("jemalloc",), ("libjemalloc.so*",),
-                 {"MALLOC_CONF": "dirty_decay_ms:-1,muzzy_decay_ms:-1"}),
-    "tcmalloc": (("tcmalloc_minimal", "tcmalloc"), ("libtcmalloc_minimal.so*", "libtcmalloc.so*"), {}),
+    "jemalloc": _Allocator(("jemalloc",), ("libjemalloc.so*",),
+                           {"MALLOC_CONF": "dirty_decay_ms:-1,muzzy_decay_ms:-1"}, "libjemalloc2", "jemalloc"),
+    "tcmalloc": _Allocator(("tcmalloc_minimal", "tcmalloc"), ("libtcmalloc_minimal.so*", "libtcmalloc.so*"),
+                           {}, "libtcmalloc-minimal4", "gperftools"),
 }
 
 
@@ -85,14 +93,14 @@ def find_malloc_library(name: str) -> Optional[str]:
     name the dynamic loader resolves (``ctypes.util.find_library``); None when not installed."""
     if name not in MALLOC_LIBRARIES:
         raise ValueError(f"unknown allocator {name!r}; choose from {sorted(MALLOC_LIBRARIES)}")
-    names, globs, _ = MALLOC_LIBRARIES[name]
+    lib = MALLOC_LIBRARIES[name]
     for folder in _search_dirs():
-        for pattern in globs:
+        for pattern in lib.globs:
             hits = sorted(p for p in folder.glob(pattern) if "debug" not in p.name) if folder.is_dir() else []
             if hits:
                 return str(hits[0])
-    for lib in names:
-        found = ctypes.util.find_library(lib)
+    for short in lib.names:
+        found = ctypes.util.find_library(short)
         if found:
             return found
     return None
@@ -106,14 +114,13 @@ def malloc_env(name: str, environ: Optional[dict[str, str]] = None) -> dict[str,
         FileNotFoundError: the library is not installed (the message says how to install it).
     """
     path = find_malloc_library(name)
+    lib = MALLOC_LIBRARIES[name]
     if path is None:
-        pkg = {"jemalloc": "libjemalloc2", "tcmalloc": "libtcmalloc-minimal4"}[name]
-        conda = {"jemalloc": "jemalloc", "tcmalloc": "gperftools"}[name]
-        raise FileNotFoundError(f"{name} is not installed: `apt install {pkg}` (Debian/Ubuntu) or "
-                                f"`conda install -c conda-forge {conda}`")
+        raise FileNotFoundError(f"{name} is not installed: `apt install {lib.apt}` (Debian/Ubuntu) or "
+                                f"`conda install -c conda-forge {lib.conda}`")
     env = os.environ if environ is None else environ
     preload = [path] + [p for p in env.get("LD_PRELOAD", "").split(":") if p and p != path]
-    return {"LD_PRELOAD": ":".join(preload), **MALLOC_LIBRARIES[name][2]}
+    return {"LD_PRELOAD": ":".join(preload), **lib.env}
 
 
 def allocator_hint() -> Optional[str]:

@@ -240,14 +240,15 @@ class InteractionConv(MessagePassing):
         # phi3's last bias is such a shift: it enters as value 0 (bias - bias.detach()), so it
         # keeps its (vanishing) gradient without a pass over the edges.
         b = self.phi3.lin2.bias
+        b_zero = b - b.detach()
         with torch.no_grad():
             shift = logit.amax(0, keepdim=True) if logit.size(0) else logit.new_zeros(1, logit.size(1))
-        e = (logit - (shift - (b - b.detach()))).exp_()  # exp in place: one [E, h] buffer less
+        e = (logit - (shift - b_zero)).exp_()  # exp in place: one [E, h] buffer less
         den = edges.scatter_sum(e)  # [Nd, h]; 0 only for targets without edges
         has_edges = edges.ptr[1:] > edges.ptr[:-1]
         if bool((den[has_edges] < 1e-20).any()):
             shift = edges.segment_max(logit).index_select(0, edges.dst)
-            e = torch.exp(logit - (shift - (b - b.detach())))
+            e = torch.exp(logit - (shift - b_zero))
             den = edges.scatter_sum(e)
         # Σ_j alpha_ij (v_ij + b_v) = Σ_j alpha_ij v_ij + b_v on targets with edges
         weighted = value.mul_(e) if not torch.is_grad_enabled() else e * value  # in place: inference
