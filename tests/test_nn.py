@@ -11,7 +11,7 @@ from torch_geometric.utils import scatter, softmax
 from graphs import random_scene
 from proin_pyg.nn import InteractionConv, LaneConv, ProIn, ProInOutput
 from proin_pyg.nn.laneconv import lane_relations, stack_relations
-from proin_pyg.nn.sparse import EdgeSet, SparseOp
+from proin_pyg.nn.sparse import EdgeSet, LaneAdjacency, SparseOp, spmm
 
 HID = 32
 
@@ -184,7 +184,26 @@ def test_shared_edge_features_match_plain():
     edges = EdgeSet(l2m, 20, n * k)
     edges.share_edge_features(edges.src * n + edges.dst // k)
     assert edges.group_first.numel() < l2m.size(1)
+    # each group's edges share their source: the group's source row is every member's source
+    assert torch.equal(edges.group_src.gather_index[edges.group_op.gather_index], edges.src)
     torch.testing.assert_close(conv(x_src, x_dst, l2m, attr, edges=edges), ref, atol=1e-5, rtol=1e-5)
+
+
+def test_shared_edge_features_across_sources_match_plain():
+    """Groups whose edges share Δd but not their source: no per-group source part."""
+    torch.manual_seed(0)
+    conv = InteractionConv(8, 8, hidden=16)
+    ei = torch.tensor([[0, 1, 2, 3, 1, 4], [0, 0, 1, 1, 2, 2]])
+    group = torch.tensor([0, 0, 1, 1, 2, 2])  # two sources per group
+    attr = torch.randn(3, 2)[group]
+    x_src, x_dst = torch.randn(5, 8), torch.randn(3, 8)
+    ref = conv(x_src, x_dst, ei, attr, fast=False)
+    edges = EdgeSet(ei, 5, 3)
+    edges.share_edge_features(group[edges.perm])
+    assert edges.group_src is None and edges.group_first.numel() == 3
+    with pytest.raises(ValueError, match="do not share"):
+        edges.gather_group_src(x_src)
+    torch.testing.assert_close(conv(x_src, x_dst, ei, attr, edges=edges), ref, atol=1e-5, rtol=1e-5)
 
 
 def test_softmax_stable_for_far_apart_targets(monkeypatch: pytest.MonkeyPatch):
@@ -248,6 +267,53 @@ def test_sparse_rows_transpose_equals_dense_product():
     out = SparseOp(row, col, (3, 5), sparse_rows_t=True).apply_t(g.bfloat16())
     assert out.dtype == torch.float32  # half input summed in float32
     torch.testing.assert_close(out, dense.t() @ g.bfloat16().float())
+
+
+@pytest.mark.parametrize("sparse_below", [0.0, 0.5, 1.01])  # all dense, mixed, all sparse
+def test_laneconv_sparse_relations_match_reference(sparse_below: float):
+    torch.manual_seed(0)
+    rels = lane_relations([1])  # pre_1, suc_1, left, right
+    lanes = 30
+    eis = {"pre_1": torch.stack([torch.randperm(lanes)[:25], torch.randint(0, lanes, (25,))]),
+           "suc_1": torch.stack([torch.randperm(lanes)[:28], torch.randint(0, lanes, (28,))]),
+           # left: 4 source lanes, one of them with 3 targets; right: a single edge
+           "left": torch.tensor([[3, 3, 3, 7, 11, 29], [0, 1, 2, 8, 12, 28]]),
+           "right": torch.tensor([[5], [6]])}
+    idx = stack_relations(eis, rels, lanes)
+    adjacency = LaneAdjacency(idx, lanes, len(rels), sparse_below, sparse_min_rows=0)
+    dense_want = {0.0: [0, 1, 2, 3], 0.5: [0, 1], 1.01: []}[sparse_below]
+    assert adjacency.dense_relations == dense_want
+    assert [r for r, _ in adjacency.sparse_sources] == [r for r in range(4) if r not in dense_want]
+    if sparse_below == 0.5:
+        torch.testing.assert_close(adjacency.sparse_sources[0][1], torch.tensor([3, 7, 11, 29]))
+        # left and right would save 26 + 29 rows: not enough for sparse_min_rows=56
+        few = LaneAdjacency(idx, lanes, len(rels), sparse_below, sparse_min_rows=56)
+        assert few.dense_relations == [0, 1, 2, 3] and few.sparse_sources == []
+    conv = LaneConv(8, len(rels)).double()
+    x = torch.randn(lanes, 8, dtype=torch.double, requires_grad=True)
+    out = conv(x, idx, adjacency)
+    ref = conv(x, idx, fast=False)
+    torch.testing.assert_close(out, ref)
+    ga = torch.autograd.grad(out.square().sum(), [x, *conv.parameters()])
+    gb = torch.autograd.grad(ref.square().sum(), [x, *conv.parameters()])
+    for a, b in zip(ga, gb):
+        torch.testing.assert_close(a, b)
+
+
+def test_spmm_records_a_graph_only_when_needed():
+    row, col = torch.tensor([0, 0, 2]), torch.tensor([1, 3, 3])
+    op = SparseOp(row, col, (3, 4))
+    x = torch.randn(4, 2, requires_grad=True)
+    want = torch.stack([x[1] + x[3], torch.zeros(2), x[3]]).detach()
+    out = spmm(op, x)
+    assert out.grad_fn is not None
+    torch.testing.assert_close(out.detach(), want)
+    (grad,) = torch.autograd.grad(out.sum(), x)
+    torch.testing.assert_close(grad, torch.tensor([[0.0, 0], [1, 1], [0, 0], [2, 2]]))
+    with torch.no_grad():
+        plain = spmm(op, x)
+    assert plain.grad_fn is None
+    torch.testing.assert_close(plain, want)
 
 
 def test_interaction_post_block_residual():
@@ -332,6 +398,8 @@ def test_repeat_targets_lists_every_edge_once_per_copy():
     assert torch.equal(edges.dst[base] * 2 <= rep.dst, torch.ones_like(rep.dst, dtype=torch.bool))
     # group_first: one representative copy per base edge, and it is a copy of that edge
     assert torch.equal(base[rep.group_first], torch.arange(edges.num_edges))
+    # group_src: the copies of an edge share its source
+    assert torch.equal(rep.group_src.gather_index[base], rep.src)
 
 
 def test_lane_mode_edges_built_in_model_match_materialised():

@@ -46,7 +46,9 @@ class InteractionConv(MessagePassing):
 
     Implementation (identical in value to eq. 3/4): phi2's first Linear is split over the three
     concatenated parts, so the a_i W1 and m_j parts are computed once per node and gathered; only the
-    phi1(Δd) part is per edge, with phi1's last Linear folded into it. phi2's last Linear is folded
+    phi1(Δd) part is per edge, with phi1's last Linear folded into it (once per group of edges
+    that share Δd and source, e.g. the K lane->mode copies of a lane->agent edge: then the m_j
+    part is added per group too). phi2's last Linear is folded
     into W3 and into phi3's first Linear (g itself is never formed). The default ``fast`` path sorts
     the edges by target and uses CSR products for scatters and gather backwards, and adds no
     per-channel constant per edge: the bias of the value g W3 is added after the sum (the weights
@@ -197,14 +199,18 @@ class InteractionConv(MessagePassing):
         """Aggregate on target-sorted edges: Σ_j e_ij v_ij / Σ_j e_ij with e = exp(logit - max_i)."""
         if edges.group_op is not None:  # edges with equal Δd share phi1: compute once per group
             edge_part = self._edge_part(attr.index_select(0, edges.group_first), fw)
+            if edges.group_src is not None:  # ... and their source: add its part per group too
+                edge_part = edge_part.add_(edges.gather_group_src(src_part))
+                src_part = None
         else:
             edge_part = self._edge_part(attr, fw)
         if self.checkpoint and edges.num_edges > self.chunk_edges:
             return self._chunked(src_part, dst_part, edge_part, edges, fw, return_attention)
         return self._attend(src_part, dst_part, edge_part, edges, fw, return_attention)
 
-    def _chunked(self, src_part: Tensor, dst_part: Tensor, edge_part: Tensor, edges: EdgeSet,
-                 fw: _Folded, return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
+    def _chunked(self, src_part: Optional[Tensor], dst_part: Tensor, edge_part: Tensor,
+                 edges: EdgeSet, fw: _Folded, return_attention: bool
+                 ) -> tuple[Tensor, Optional[Tensor]]:
         """:meth:`_attend` over target ranges of ``chunk_edges`` edges, each checkpointed: only
         the per-node inputs are kept for backward, and at most one range's [E, hidden]
         activations exist at a time, in the forward and in the backward pass."""
@@ -228,11 +234,16 @@ class InteractionConv(MessagePassing):
         alpha = edges.unsort(torch.cat(alphas)) if return_attention else None
         return torch.cat(outs), alpha
 
-    def _attend(self, src_part: Tensor, dst_part: Tensor, edge_part: Tensor, edges: EdgeSet,
-                fw: _Folded, return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
-        if edges.group_op is not None:
-            edge_part = spmm(edges.group_op, edge_part)
-        pre = edges.gather_dst(dst_part).add_(edges.gather_src(src_part)).add_(edge_part)
+    def _attend(self, src_part: Optional[Tensor], dst_part: Tensor, edge_part: Tensor,
+                edges: EdgeSet, fw: _Folded, return_attention: bool
+                ) -> tuple[Tensor, Optional[Tensor]]:
+        """Softmax-weighted sum over each target's edges. ``edge_part`` is [E, h], or [G, h] per
+        group of ``edges.group_op``; ``src_part`` [Ns, h] is None when it is already in the
+        groups' rows (groups sharing their source)."""
+        pre = edges.gather_dst(dst_part)
+        if src_part is not None:
+            pre.add_(edges.gather_src(src_part))
+        pre.add_(spmm(edges.group_op, edge_part) if edges.group_op is not None else edge_part)
         logit, value = self._logit_value(F.relu_(self.phi2.norm(pre)), fw, biases=False)
         # Any per-(target, channel) shift leaves the softmax (and its gradient) unchanged. Shift by
         # the per-channel max over all edges (one cheap pass); only if some target's logits lie so

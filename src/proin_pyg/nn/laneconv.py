@@ -3,9 +3,11 @@
     y   = W_self x + Σ_r W_r (Σ_{j: (j -> i) ∈ E_r} x_j)
     out = ReLU(x + Norm(Linear(ReLU(Norm(y)))))
 
-The fast path applies every W_r first, as one GEMM x [W_1 ... W_R]^T -> [L, R*C], and then sums
-the rows W_r x_j over all relations' edges with one sparse product: only x is kept for the
-backward pass, not the R aggregated copies [L, R*C] that Linear-after-sum would save.
+The fast path applies every W_r first, as one GEMM x [W_1 ... W_R]^T -> [L, R*C] for the
+relations whose edges start at most lanes (pre/suc), and as x[S_r] W_r^T on just the source lanes
+S_r of the others (left/right); it then sums the rows W_r x_j over all relations' edges with
+sparse products: only x is kept for the backward pass, not the R aggregated copies [L, R*C] that
+Linear-after-sum would save.
 """
 from __future__ import annotations
 
@@ -86,10 +88,18 @@ class LaneConv(MessagePassing):
         if fast:
             if adjacency is None:
                 adjacency = LaneAdjacency(stacked_index, num_lanes, r_count)
-            # [W_1; ...; W_R] x in one GEMM: [L, R*C], row-major (lane, relation) blocks
-            w_rel = w[:, c:].reshape(c, r_count, c).transpose(0, 1).reshape(r_count * c, c)
-            xw = F.linear(x, w_rel).view(num_lanes * r_count, c)
-            y = F.linear(x, w[:, :c]) + adjacency.propagate(xw)
+            w_rel = w[:, c:].view(c, r_count, c)  # [C_out, R, C_in]
+            dense_rel = adjacency.dense_relations
+            dense = None
+            if dense_rel:  # [W_d; ...] x in one GEMM: [L, D*C], row-major (lane, relation) blocks
+                w_dense = w_rel[:, dense_rel].transpose(0, 1).reshape(len(dense_rel) * c, c)
+                dense = F.linear(x, w_dense).view(num_lanes * len(dense_rel), c)
+            sparse = [F.linear(x.index_select(0, lanes), w_rel[:, r]) for r, lanes in
+                      adjacency.sparse_sources]
+            agg = adjacency.propagate(dense, torch.cat(sparse) if sparse else None)
+            y = F.linear(x, w[:, :c])
+            if agg is not None:
+                y = y + agg
         else:
             agg = self.propagate(stacked_index, x=(x, None), size=(num_lanes, num_lanes * r_count))
             y = F.linear(x, w[:, :c]) + F.linear(agg.view(num_lanes, r_count * c), w[:, c:])

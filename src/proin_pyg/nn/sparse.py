@@ -116,6 +116,8 @@ class SparseOp:
         half CSR kernels, and the sums of many edges keep their precision; the result is float32."""
         if x.dtype in (torch.float16, torch.bfloat16):
             x = x.float()
+        if not torch.is_autocast_enabled(x.device.type):
+            return self._get(transpose, x.dtype) @ x.contiguous()
         with torch.autocast(x.device.type, enabled=False):  # else autocast casts it back to half
             return self._get(transpose, x.dtype) @ x.contiguous()
 
@@ -132,8 +134,11 @@ class _SpMM(torch.autograd.Function):
 
 
 def spmm(op: SparseOp, x: Tensor) -> Tensor:
-    """Differentiable ``op.apply(x)`` whose backward is the transposed sparse product."""
-    return _SpMM.apply(x, op)
+    """Differentiable ``op.apply(x)`` whose backward is the transposed sparse product (a plain
+    ``op.apply(x)`` where no gradient is recorded: inference skips the autograd.Function)."""
+    if x.requires_grad and torch.is_grad_enabled():
+        return _SpMM.apply(x, op)
+    return op.apply(x)
 
 
 class EdgeSet:
@@ -146,6 +151,9 @@ class EdgeSet:
     Attributes:
         perm: long [E] original edge id of each sorted edge.
         src, dst: long [E] sorted edges; ptr: long [Nd + 1] CSR offsets of the targets.
+        group_op, group_first: with shared edge features (:meth:`share_edge_features`), the
+            gather from G groups to the E edges and the first edge of each group [G].
+        group_src: the gather of each group's source when a group's edges share it, else None.
     """
 
     def __init__(self, edge_index: Tensor, num_src: int, num_dst: int) -> None:
@@ -164,13 +172,15 @@ class EdgeSet:
 
         self.group_op: Optional[SparseOp] = None
         self.group_first: Optional[Tensor] = None
+        self.group_src: Optional[SparseOp] = None
         self._chunks: dict[int, list[tuple[int, int, "EdgeSet"]]] = {}
 
     def share_edge_features(self, key: Tensor) -> None:
         """Declare that sorted edges with equal ``key`` [E] have equal edge features.
 
         Layers then compute per-edge features once per group and gather them (e.g. lane->mode
-        edges repeat each lane->agent edge K times with the same Δd).
+        edges repeat each lane->agent edge K times with the same Δd). Where every group's edges
+        also share their source (checked), :attr:`group_src` is set as well.
         """
         e = key.numel()
         uniq, inverse = torch.unique(key, return_inverse=True)
@@ -178,13 +188,27 @@ class EdgeSet:
         self.group_op = SparseOp(eid, inverse, (e, uniq.numel()), gather_index=inverse)
         self.group_first = torch.full((uniq.numel(),), e, device=key.device).scatter_reduce_(
             0, inverse, eid, "amin")
+        first_src = self.src.index_select(0, self.group_first)
+        shared = bool(torch.equal(first_src.index_select(0, inverse), self.src))
+        self.group_src = self._group_src_op(first_src) if shared else None
+
+    def _group_src_op(self, group_src: Tensor) -> SparseOp:
+        """Row selection of the source feature of each group (groups sharing one source)."""
+        gid = torch.arange(group_src.numel(), device=group_src.device)
+        return SparseOp(gid, group_src, (group_src.numel(), self.num_src), gather_index=group_src)
+
+    def gather_group_src(self, x: Tensor) -> Tensor:
+        """[Ns, C] -> [G, C]: x at the source shared by each group's edges (:attr:`group_src`)."""
+        if self.group_src is None:
+            raise ValueError("the edge groups do not share their sources")
+        return spmm(self.group_src, x)
 
     def repeat_targets(self, k: int) -> tuple["EdgeSet", Tensor]:
         """The edges of every target i repeated for its ``k`` copies i·k + c (c = 0..k−1).
 
         Builds e.g. the lane->mode edges of K modes per agent from the lane->agent edges without
-        sorting: target-major, so already sorted. Edge features are declared shared between the
-        ``k`` copies of an edge (:meth:`share_edge_features`).
+        sorting: target-major, so already sorted. Edge features and sources are declared shared
+        between the ``k`` copies of an edge (:meth:`share_edge_features`).
 
         Returns:
             (edges over ``num_dst * k`` targets, base [E·k] index of each new sorted edge into
@@ -202,6 +226,7 @@ class EdgeSet:
         first = torch.empty(self.num_edges, dtype=torch.long, device=dst.device)
         first[base.flip(0)] = torch.arange(dst.numel() - 1, -1, -1, device=dst.device)
         out.group_first = first
+        out.group_src = out._group_src_op(self.src)  # the copies of an edge keep its source
         return out, base
 
     def chunks(self, max_edges: int) -> list[tuple[int, int, "EdgeSet"]]:
@@ -266,19 +291,58 @@ class EdgeSet:
 
 
 class LaneAdjacency:
-    """The stacked lane relations as one sparse operator (see LaneConv).
+    """The stacked lane relations as sparse operators (see LaneConv).
 
-    ``stacked_index`` rows: source lane j, ``target * R + r``. The operator sums, for every target
-    lane i, the rows ``j * R + r`` of a per-(lane, relation) feature table [L*R, C] over its
-    relation-r sources j: ``(A z)_i = Σ_r Σ_{j ∈ N_r(i)} z_{j·R + r}``.
+    ``stacked_index`` rows: source lane j, ``target * R + r``. Relations whose edges start at
+    ``sparse_below`` or more of the lanes are *dense*: their features come as one table
+    [L*D, C] over all lanes, row ``j * D + d`` for the d-th dense relation. The others (e.g. left
+    and right, ~26 % of the lanes each on AV1) are *sparse*: only the rows of their source lanes
+    are formed, [S_r, C] for each (stacked in relation order), provided that saves at least
+    ``sparse_min_rows`` rows in all (a batch; in a single scene the few extra operations cost
+    more than the rows they save, measured in bench/README.md). The operators sum, for every target
+    lane i, the rows of its relation-r sources j: ``(A z)_i = Σ_r Σ_{j ∈ N_r(i)} z_{row(j, r)}``.
+
+    Attributes:
+        dense_relations: the D dense relation ids, in order.
+        sparse_sources: (relation id, long [S_r] sorted source lanes) of each sparse relation.
     """
 
-    def __init__(self, stacked_index: Tensor, num_lanes: int, num_relations: int) -> None:
-        r = num_relations
-        target, rel = stacked_index[1] // r, stacked_index[1] % r
-        self.op = SparseOp(target, stacked_index[0] * r + rel, (num_lanes, num_lanes * r),
-                           sparse_rows_t=True)
+    def __init__(self, stacked_index: Tensor, num_lanes: int, num_relations: int,
+                 sparse_below: float = 0.5, sparse_min_rows: int = 4096) -> None:
+        r, device = num_relations, stacked_index.device
+        src, target, rel = stacked_index[0], stacked_index[1] // r, stacked_index[1] % r
+        used = torch.zeros(r, num_lanes, dtype=torch.bool, device=device)
+        used[rel, src] = True
+        counts = used.sum(1).tolist()
+        sparse = [i for i in range(r) if 0 < counts[i] < sparse_below * num_lanes]
+        if sum(num_lanes - counts[i] for i in sparse) < sparse_min_rows:
+            sparse = []
+        dense = [i for i in range(r) if counts[i] and i not in sparse]
+        self.dense_relations = dense
+        self.sparse_sources = [(i, used[i].nonzero().squeeze(1)) for i in sparse]
+        pos = torch.full((r,), -1, dtype=torch.long, device=device)  # place of a dense relation
+        pos[dense] = torch.arange(len(dense), device=device)
+        is_dense = pos[rel] >= 0
+        d = len(dense)
+        self.dense_op = SparseOp(target[is_dense], src[is_dense] * d + pos[rel[is_dense]],
+                                 (num_lanes, num_lanes * d), sparse_rows_t=True) if d else None
+        self.sparse_op: Optional[SparseOp] = None
+        if sparse:
+            # row of (j, r) in the stacked sparse table: offset of r + rank of j among r's sources
+            offset = torch.zeros(r, dtype=torch.long, device=device)
+            offset[sparse] = torch.tensor([0] + [counts[i] for i in sparse[:-1]],
+                                          device=device).cumsum(0)
+            rank = used.cumsum(1) - 1  # [R, L]
+            s_src, s_rel = src[~is_dense], rel[~is_dense]
+            rows = offset[s_rel] + rank[s_rel, s_src]
+            self.sparse_op = SparseOp(target[~is_dense], rows,
+                                      (num_lanes, sum(counts[i] for i in sparse)), sparse_rows_t=True)
 
-    def propagate(self, z: Tensor) -> Tensor:
-        """[L*R, C] per-(source lane, relation) features -> [L, C] sums per target lane."""
-        return spmm(self.op, z)
+    def propagate(self, dense: Optional[Tensor], sparse: Optional[Tensor]) -> Optional[Tensor]:
+        """Sums per target lane [L, C] of the dense table [L*D, C] and the stacked sparse rows
+        [ΣS_r, C] (each None when there are no such relations); None when both are."""
+        out = spmm(self.dense_op, dense) if self.dense_op is not None else None
+        if self.sparse_op is not None:
+            part = spmm(self.sparse_op, sparse)
+            out = part if out is None else out + part
+        return out
