@@ -267,8 +267,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--real", nargs="?", const=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
-                    default=None, help="use the real AV1 and AV2 samples in this folder")
+    shared = os.environ.get("PROIN_SHARED_DATA",
+                            str(Path(__file__).resolve().parents[2] / "shared" / "data"))
+    ap.add_argument("--real", nargs="?", const=shared, default=None,
+                    help="use the real AV1 and AV2 samples in this folder (default: $PROIN_SHARED_DATA, "
+                         "else ../shared/data)")
     ap.add_argument("--only", default=None, help="run one preset (substring match)")
     ap.add_argument("--mallopt-mb", type=int, default=1024,
                     help="glibc mmap threshold in MB as `proin fit` sets it (keep_freed_memory); 0 keeps "
