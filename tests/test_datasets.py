@@ -6,6 +6,7 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from torch import Tensor
@@ -339,6 +340,22 @@ def test_collate_scenes_equals_pyg_batching(av1_tmp: Path, av1_root: Path, av2_t
                         assert torch.equal(other[name], value), (store._key, name)
     plain = [HeteroData(agent={"x": torch.full((2, 1), float(i))}) for i in range(2)]
     assert_batches_equal(collate_scenes(plain), Batch.from_data_list(plain))  # no increment rule
+
+
+@pytest.mark.parametrize("grad", [False, True])  # numpy path; torch path (kept for other devices)
+def test_collate_increments_by_hand(grad: bool) -> None:
+    from proin_pyg.data.collate import _add_increments
+
+    sizes = np.array([2, 0, 3])
+    value = torch.zeros(2, 5, requires_grad=grad) * 1  # [rows, total], edge_index-like layout
+    _add_increments(value, torch.tensor([[0, 0], [10, 1], [20, 2]]), sizes, dim=1)
+    assert value.tolist() == [[0, 0, 20, 20, 20], [0, 0, 2, 2, 2]]
+    rows_first = torch.zeros(5, 2, requires_grad=grad) * 1  # [total, rows]
+    _add_increments(rows_first, torch.tensor([[0, 0], [10, 1], [20, 2]]), sizes, dim=0)
+    assert rows_first.tolist() == [[0, 0], [0, 0], [20, 2], [20, 2], [20, 2]]
+    scalar = torch.ones(5, 3, requires_grad=grad) * 1  # [total, C], one increment per item
+    _add_increments(scalar, torch.tensor([0, 7, 5]), sizes, dim=0)
+    assert scalar[:, 0].tolist() == [1, 1, 6, 6, 6] and scalar[:, 2].tolist() == [1, 1, 6, 6, 6]
 
 
 def test_collate_scenes_in_worker_processes(av2_tmp: Path) -> None:
