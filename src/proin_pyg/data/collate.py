@@ -68,7 +68,7 @@ def collate_scenes(data_list: Sequence[HeteroData]) -> Batch:
             by_key[store._key].append(store)
     counts = {t: torch.tensor([d._node_store_dict[t].num_nodes for d in data_list])
               for t in first.node_types}
-    offsets = {t: _cumsum(c) for t, c in counts.items()}  # [B + 1]
+    offsets: dict[Any, Tensor] = {t: _cumsum(c) for t, c in counts.items()}  # [B + 1]
     slice_dict: dict[Any, dict] = {}
     inc_dict: dict[Any, dict] = {}
     for out_store in out.stores:
@@ -106,11 +106,12 @@ def collate_scenes(data_list: Sequence[HeteroData]) -> Batch:
 
 
 def _collate_tensor(first: HeteroData, attr: str, values: list[Tensor], store: Any,
-                    inc_types: tuple[str, ...], offsets: dict[str, Tensor]
+                    inc_types: tuple[str, ...], offsets: dict[Any, Tensor]
                     ) -> tuple[Tensor, Tensor, Tensor]:
     """One tensor attribute: (concatenation with offsets added, slices [B + 1], increments).
 
-    ``inc_types``: () no increment, (t,) node counts of type t, (s, d) one row per type."""
+    ``inc_types``: () no increment, (t,) node counts of type t, (s, d) one row per type.
+    ``offsets``: node type -> [B + 1] prefix sums of the node counts (pairs of types are added)."""
     cat_dim = first.__cat_dim__(attr, values[0], store)
     if cat_dim is None:  # stacked along a new leading dimension
         values, cat_dim = [v.unsqueeze(0) for v in values], 0
@@ -124,8 +125,11 @@ def _collate_tensor(first: HeteroData, attr: str, values: list[Tensor], store: A
         incs = offsets[inc_types[0]][:-1]
         _add_increments(value, incs, sizes, dim)
         return value, slices, incs
-    # (source type, target type): one row per type, e.g. edge_index [2, E]
-    incs = torch.stack([offsets[t][:-1] for t in inc_types], 1)  # [B, rows]
+    # (source type, target type): one row per type, e.g. edge_index [2, E]; formed once per
+    # batch for each pair of types (kept in ``offsets`` under the pair)
+    incs = offsets.get(inc_types)
+    if incs is None:
+        incs = offsets[inc_types] = torch.stack([offsets[t][:-1] for t in inc_types], 1)  # [B, rows]
     _add_increments(value, incs, sizes, dim)
     return value, slices, incs.unsqueeze(-1)
 
