@@ -7,7 +7,7 @@ increment (``__inc__``) and adds it scene by scene before one concatenation. For
 counts once per batch and adds all offsets of an attribute in one operation; values that are not
 tensors go through PyG's own collation. The result is a ``torch_geometric.data.Batch`` with the same
 attributes, slices and increments as ``Batch.from_data_list`` (tested), so ``get_example``,
-``to_data_list`` and device transfer work as usual. About 1.7x faster on 32 AV1 scenes
+``to_data_list`` and device transfer work as usual. About 2.2x faster on 32 AV1 scenes
 (bench/README.md).
 """
 from __future__ import annotations
