@@ -320,23 +320,26 @@ class LaneAdjacency:
         dense = [i for i in range(r) if counts[i] and i not in sparse]
         self.dense_relations = dense
         self.sparse_sources = [(i, used[i].nonzero().squeeze(1)) for i in sparse]
-        pos = torch.full((r,), -1, dtype=torch.long, device=device)  # place of a dense relation
-        pos[dense] = torch.arange(len(dense), device=device)
-        is_dense = pos[rel] >= 0
-        d = len(dense)
-        self.dense_op = SparseOp(target[is_dense], src[is_dense] * d + pos[rel[is_dense]],
-                                 (num_lanes, num_lanes * d), sparse_rows_t=True) if d else None
+        self.dense_op: Optional[SparseOp] = None
         self.sparse_op: Optional[SparseOp] = None
         if sparse:
+            is_sparse = torch.zeros(r, dtype=torch.bool, device=device)
+            is_sparse[sparse] = True
+            on_sparse = is_sparse[rel]  # [E]
             # row of (j, r) in the stacked sparse table: offset of r + rank of j among r's sources
             offset = torch.zeros(r, dtype=torch.long, device=device)
             offset[sparse] = torch.tensor([0] + [counts[i] for i in sparse[:-1]],
                                           device=device).cumsum(0)
             rank = used.cumsum(1) - 1  # [R, L]
-            s_src, s_rel = src[~is_dense], rel[~is_dense]
-            rows = offset[s_rel] + rank[s_rel, s_src]
-            self.sparse_op = SparseOp(target[~is_dense], rows,
+            s_src, s_rel = src[on_sparse], rel[on_sparse]
+            self.sparse_op = SparseOp(target[on_sparse], offset[s_rel] + rank[s_rel, s_src],
                                       (num_lanes, sum(counts[i] for i in sparse)), sparse_rows_t=True)
+            src, target, rel = src[~on_sparse], target[~on_sparse], rel[~on_sparse]
+        if dense:
+            pos = torch.full((r,), -1, dtype=torch.long, device=device)  # place among the dense
+            pos[dense] = torch.arange(len(dense), device=device)
+            self.dense_op = SparseOp(target, src * len(dense) + pos[rel],
+                                     (num_lanes, num_lanes * len(dense)), sparse_rows_t=True)
 
     def propagate(self, dense: Optional[Tensor], sparse: Optional[Tensor]) -> Optional[Tensor]:
         """Sums per target lane [L, C] of the dense table [L*D, C] and the stacked sparse rows
