@@ -7,6 +7,7 @@ incidence matrices, so every layer on that edge type reuses them. First-order au
 """
 from __future__ import annotations
 
+import contextlib
 import warnings
 from typing import Any, Optional
 
@@ -116,9 +117,10 @@ class SparseOp:
         half CSR kernels, and the sums of many edges keep their precision; the result is float32."""
         if x.dtype in (torch.float16, torch.bfloat16):
             x = x.float()
-        if not torch.is_autocast_enabled(x.device.type):
-            return self._get(transpose, x.dtype) @ x.contiguous()
-        with torch.autocast(x.device.type, enabled=False):  # else autocast casts it back to half
+        # under autocast, which would cast the product back to half (entered only then: it costs)
+        off = (torch.autocast(x.device.type, enabled=False)
+               if torch.is_autocast_enabled(x.device.type) else contextlib.nullcontext())
+        with off:
             return self._get(transpose, x.dtype) @ x.contiguous()
 
 
