@@ -15,7 +15,10 @@ Resumable: a run with ``test_metrics.json`` is skipped; an unfinished one contin
 overrides it was started with and refuses to continue under others. ``OUT`` must be new or a
 folder this script made (``OUT/TABLE.json``). The table (markdown, also ``OUT/table.md``): per row
 the mean ± sample std over seeds and the per-seed values, then Table III's per-branch FDE / hit
-rate (branches sorted by FDE in each run, then averaged over seeds rank by rank).
+rate (branches sorted by FDE in each run, then averaged over seeds rank by rank), then each row
+minus the ``full`` row on the same seeds (paired), with a 95 % t interval and "noise" where it holds 0.
+``--report`` runs nothing and prints the table of what OUT holds, e.g. after two invocations ran
+side by side (one thread each: ``OMP_NUM_THREADS=1``) on disjoint rows or seeds of one OUT.
 """
 from __future__ import annotations
 
@@ -205,7 +208,39 @@ def format_table(results: dict[str, dict[int, dict[str, Any]]]) -> str:
                 mean_fde = f"{statistics.mean(fde):.2f}" if fde else "—"
                 cells.append(f"{mean_fde}/{statistics.mean(hit):.1f}")
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return "\n".join(lines + paired_lines(results))
+
+
+#: two-sided 95 % Student t quantiles by degrees of freedom (n - 1); 1.96 beyond
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+def paired_lines(results: dict[str, dict[int, dict[str, Any]]], key: str = "test_minFDE_6",
+                 reference: str = "full") -> list[str]:
+    """Each row minus ``reference`` on the seeds both have: mean ± std, 95 % interval, verdict.
+
+    The arms are paired by seed (same data order, same initial draw where shapes agree), so the
+    per-seed difference cancels the seed's own luck; a difference whose 95 % t interval holds 0 is
+    reported as noise.
+    """
+    if reference not in results or len(results) < 2:
+        return []
+    lines = ["", f"{key} minus {reference}'s on the same seed (paired; negative is better):", "",
+             "| row | pairs | mean ± std | 95 % interval | verdict |", "|---|---|---|---|---|"]
+    for label, runs in results.items():
+        seeds = sorted(set(runs) & set(results[reference]))
+        if label == reference or not seeds:
+            continue
+        diffs = [float(runs[s][key]) - float(results[reference][s][key]) for s in seeds]
+        if len(diffs) == 1:
+            lines.append(f"| {label} | 1 | {diffs[0]:+.3f} | — | one pair: no interval |")
+            continue
+        mean, std = statistics.mean(diffs), statistics.stdev(diffs)
+        half = T975.get(len(diffs) - 1, 1.96) * std / math.sqrt(len(diffs))
+        verdict = "noise" if mean - half <= 0.0 <= mean + half else ("better" if mean < 0 else "worse")
+        lines.append(f"| {label} | {len(diffs)} | {mean:+.3f} ± {std:.3f} | "
+                     f"[{mean - half:+.3f}, {mean + half:+.3f}] | {verdict} |")
+    return lines
 
 
 def collect(out: Path, rows: Sequence[Row], seeds: Sequence[int]) -> dict[str, dict[int, dict[str, Any]]]:
@@ -259,7 +294,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--with", dest="with_", type=Path, nargs="*", default=[],
                     help="configs applied after each row (a shorter schedule, conf/lean.yaml, ...)")
     ap.add_argument("--seeds", default="0", help="comma-separated seeds, one run each")
-    where = ap.add_mutually_exclusive_group(required=True)
+    where = ap.add_mutually_exclusive_group()
     where.add_argument("--root", help="the data root (data.init_args.root)")
     where.add_argument("--av1-3k", action="store_true",
                        help="the real argoverse1-3k set (2,800 train / 500 val) of ../shared/data, unpacked "
@@ -267,12 +302,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--map-dir", default=None, help="AV1 map folder when not ROOT/map_files")
     ap.add_argument("--out", type=Path, required=True, help="where the runs and table.md go")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    ap.add_argument("--report", action="store_true",
+                    help="run nothing: the table of the runs OUT already holds (for runs made by several "
+                         "invocations side by side)")
     args = ap.parse_args(argv)
     rows = [parse_row(r) for r in (TABLES[args.table] if args.table else args.rows)]
+    if not args.report and not (args.root or args.av1_3k):
+        ap.error("one of --root or --av1-3k is required (except with --report)")
     for path in [args.base, *args.with_]:
         if not path.is_file():
             raise FileNotFoundError(f"no config file {path}")
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.report:
+        text = format_table(collect(args.out, rows, seeds))
+        print(text)
+        return 0
     if args.av1_3k:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from quality import SHARED, real_root

@@ -90,3 +90,32 @@ def test_table_presets_are_the_papers_rows_in_order() -> None:
     assert table.TABLES["2"] == ["loss_neither", "loss_allocation", "loss_endpoint", "full"]
     for name in {*table.TABLES["1"], *table.TABLES["2"]}:
         assert table.parse_row(name).config.is_file()
+
+
+def test_paired_differences_and_their_verdicts() -> None:
+    def run(fde: float) -> dict[str, float]:
+        return {"test_minFDE_6": fde, "test_brier_minFDE_6": fde, "test_MR_6": 0.0, "test_minADE_6": fde}
+
+    results = {"full": {0: run(2.0), 1: run(3.0), 2: run(2.5)},
+               "same": {0: run(2.1), 1: run(2.9), 2: run(2.5)},    # diffs +0.1, -0.1, 0
+               "worse": {0: run(2.5), 1: run(3.6), 2: run(3.0)},   # diffs +0.5, +0.6, +0.5
+               "single": {1: run(2.0)}}
+    lines = table.paired_lines(results)
+    # "same": mean 0, std 0.1, half width 4.303 * 0.1 / sqrt(3) = 0.248
+    assert "| same | 3 | +0.000 ± 0.100 | [-0.248, +0.248] | noise |" in lines
+    # "worse": mean 0.5333, std 0.0577, half width 4.303 * 0.05774 / sqrt(3) = 0.1434
+    assert "| worse | 3 | +0.533 ± 0.058 | [+0.390, +0.677] | worse |" in lines
+    assert "| single | 1 | -1.000 | — | one pair: no interval |" in lines
+    assert not any(x.startswith("| full |") for x in lines)
+    assert table.paired_lines({"same": results["same"]}) == []  # no reference row, no section
+
+
+def test_report_prints_what_the_folder_holds(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    metrics = {"test_minFDE_6": 1.25, "test_brier_minFDE_6": 1.5, "test_MR_6": 0.125, "test_minADE_6": 0.75}
+    (tmp_path / "full" / "seed0").mkdir(parents=True)
+    (tmp_path / "full" / "seed0" / "test_metrics.json").write_text(json.dumps(metrics))
+    assert table.main(["--rows", "full", "one_stage", "--seeds", "0,1", "--out", str(tmp_path), "--report"]) == 0
+    text = capsys.readouterr().out
+    assert "| full | 1 | 1.250 | 1.500 | 12.500 | 0.750 | s0 1.250 |" in text
+    assert "one_stage" not in text  # no run of it: no line, nothing started
+    assert not (tmp_path / "one_stage").exists()
