@@ -148,10 +148,13 @@ def test_experiment_overlays_compose_with_the_dataset_configs(dataset: str, monk
                 "-c", str(CONF / "experiments" / "a2a_self_loops.yaml"))
     graph = cli.datamodule.interaction_transforms()[0]
     assert graph.a2a_self_loops is True and graph.a2a_radius == 100.0
-    cli = build(monkeypatch, tmp_path, "-c", str(CONF / f"{dataset}.yaml"),
-                "-c", str(CONF / "experiments" / "detached_scores.yaml"))
-    assert cli.model.model.init_args["detach_scores"] is True
+    # the dataset configs detach the score head's inputs (issue 16); the overlay gives the other arm
+    cli = build(monkeypatch, tmp_path, "-c", str(CONF / f"{dataset}.yaml"))
     assert all(decoder.detach_scores for decoder in cli.model.model.decoders)
+    cli = build(monkeypatch, tmp_path, "-c", str(CONF / f"{dataset}.yaml"),
+                "-c", str(CONF / "experiments" / "attached_scores.yaml"))
+    assert cli.model.model.init_args["detach_scores"] is False
+    assert not any(decoder.detach_scores for decoder in cli.model.model.decoders)
 
 
 @pytest.mark.parametrize("dataset", ["av1", "av2"])
