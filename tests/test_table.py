@@ -48,7 +48,11 @@ def test_two_rows_two_seeds_then_resume(generated_root: Path, tmp_path: Path) ->
     assert metrics["one_stage", 0] != metrics["one_stage", 1]  # the seed reached the run
     assert (out / "table.md").read_text() == text + "\n"
     assert "Per-branch FDE / hit rate" in text
-    assert [sum(x.startswith(f"| {r} |") for x in text.splitlines()) for r in ("one_stage", "full")] == [2, 2]
+    # each row in the main table and in Table III; one_stage also minus full on the same seeds
+    assert [sum(x.startswith(f"| {r} |") for x in text.splitlines()) for r in ("one_stage", "full")] == [3, 2]
+    diffs = [metrics["one_stage", s]["test_minFDE_6"] - metrics["full", s]["test_minFDE_6"] for s in (0, 1)]
+    paired = next(x for x in text.splitlines() if x.startswith("| one_stage | 2 | ") and "[" in x)
+    assert f"{np.mean(diffs):+.3f} ± {np.std(diffs, ddof=1):.3f}" in paired
 
     # finished runs are skipped; an unfinished one continues from its last checkpoint
     (out / "full" / "seed1" / "test_metrics.json").unlink()
