@@ -16,7 +16,8 @@ overrides it was started with and refuses to continue under others. ``OUT`` must
 folder this script made (``OUT/TABLE.json``). The table (markdown, also ``OUT/table.md``): per row
 the mean ± sample std over seeds and the per-seed values, then Table III's per-branch FDE / hit
 rate (branches sorted by FDE in each run, then averaged over seeds rank by rank), then each row
-minus the ``full`` row on the same seeds (paired), with a 95 % t interval and "noise" where it holds 0.
+minus the ``full`` row (or ``--reference LABEL``) on the same seeds (paired), with a 95 % t interval
+and "noise" where it holds 0.
 ``--report`` runs nothing and prints the table of what OUT holds, e.g. after two invocations ran
 side by side (one thread each: ``OMP_NUM_THREADS=1``) on disjoint rows or seeds of one OUT.
 """
@@ -182,8 +183,9 @@ def _by_fde(metrics: dict[str, Any]) -> list[tuple[float, float]]:
     return sorted(pairs, key=lambda p: (p[0] is None or math.isnan(p[0]), p[0] or 0.0))
 
 
-def format_table(results: dict[str, dict[int, dict[str, Any]]]) -> str:
-    """Markdown: one line per row with mean ± std and per-seed values, then the branch table."""
+def format_table(results: dict[str, dict[int, dict[str, Any]]], reference: str = "full") -> str:
+    """Markdown: one line per row with mean ± std and per-seed values, the branch table, then
+    each row minus ``reference`` on the same seeds."""
     lines = ["| row | seeds | " + " | ".join(t for _, t, _ in COLUMNS) + " | minFDE_6 per seed |",
              "|---" * (len(COLUMNS) + 3) + "|"]
     for label, runs in results.items():
@@ -208,7 +210,7 @@ def format_table(results: dict[str, dict[int, dict[str, Any]]]) -> str:
                 mean_fde = f"{statistics.mean(fde):.2f}" if fde else "—"
                 cells.append(f"{mean_fde}/{statistics.mean(hit):.1f}")
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    return "\n".join(lines + paired_lines(results))
+    return "\n".join(lines + paired_lines(results, reference=reference))
 
 
 #: two-sided 95 % Student t quantiles by degrees of freedom (n - 1); 1.96 beyond
@@ -255,7 +257,8 @@ def collect(out: Path, rows: Sequence[Row], seeds: Sequence[int]) -> dict[str, d
 
 def run_table(base: Path, rows: Sequence[Row], seeds: Sequence[int], out: Path, root: str,
               map_dir: str | None = None, with_: Sequence[Path] = (), overrides: Sequence[str] = (),
-              runner: Runner = subprocess_runner, dry_run: bool = False) -> tuple[str, list[str]]:
+              runner: Runner = subprocess_runner, dry_run: bool = False,
+              reference: str = "full") -> tuple[str, list[str]]:
     """Run every (row, seed) not finished yet; returns (the table, the failures)."""
     root = str(Path(root).resolve())
     map_dir = str(Path(map_dir).resolve()) if map_dir else None
@@ -275,7 +278,7 @@ def run_table(base: Path, rows: Sequence[Row], seeds: Sequence[int], out: Path, 
             print(f"{row.label} seed {seed}: {status}", flush=True)
             if status.startswith("failed"):
                 failures.append(f"{row.label} seed {seed}: {status}")
-    table = format_table(collect(out, rows, seeds))
+    table = format_table(collect(out, rows, seeds), reference=reference)
     if not dry_run:
         _write_text(out / "table.md", table + "\n")
     return table, failures
@@ -305,6 +308,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--report", action="store_true",
                     help="run nothing: the table of the runs OUT already holds (for runs made by several "
                          "invocations side by side)")
+    ap.add_argument("--reference", default="full", metavar="LABEL",
+                    help="the row the others are paired against, seed by seed (full)")
     args = ap.parse_args(argv)
     rows = [parse_row(r) for r in (TABLES[args.table] if args.table else args.rows)]
     if not args.report and not (args.root or args.av1_3k):
@@ -314,7 +319,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise FileNotFoundError(f"no config file {path}")
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.report:
-        text = format_table(collect(args.out, rows, seeds))
+        text = format_table(collect(args.out, rows, seeds), reference=args.reference)
         print(text)
         return 0
     if args.av1_3k:
@@ -325,7 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.root = cache / "argoverse1-3k" if args.dry_run else real_root(cache)
         args.map_dir = str(SHARED / "argoverse1" / "map_files")
     table, failures = run_table(args.base, rows, seeds, args.out, os.fspath(args.root), args.map_dir,
-                                args.with_, overrides, dry_run=args.dry_run)
+                                args.with_, overrides, dry_run=args.dry_run, reference=args.reference)
     if not args.dry_run:
         print("\n" + table)
     for failure in failures:

@@ -123,3 +123,20 @@ def test_report_prints_what_the_folder_holds(tmp_path: Path, capsys: pytest.Capt
     assert "| full | 1 | 1.250 | 1.500 | 12.500 | 0.750 | s0 1.250 |" in text
     assert "one_stage" not in text  # no run of it: no line, nothing started
     assert not (tmp_path / "one_stage").exists()
+
+
+def test_report_pairs_against_the_named_reference(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for label, fdes in {"full": (2.0, 3.0), "base": (2.5, 2.5), "arm": (2.25, 2.75)}.items():
+        for seed, fde in enumerate(fdes):
+            (tmp_path / label / f"seed{seed}").mkdir(parents=True)
+            metrics = {"test_minFDE_6": fde, "test_brier_minFDE_6": fde, "test_MR_6": 0.0, "test_minADE_6": fde}
+            (tmp_path / label / f"seed{seed}" / "test_metrics.json").write_text(json.dumps(metrics))
+    argv = ["--rows", "full", "base=conf/ablation/full.yaml", "arm=conf/ablation/full.yaml", "--seeds", "0,1",
+            "--out", str(tmp_path), "--report", "--reference", "base"]
+    assert table.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "test_minFDE_6 minus base's on the same seed" in text
+    # arm - base: -0.25, +0.25 (mean 0, std 0.354); full - base: -0.5, +0.5 (mean 0, std 0.707)
+    assert "| arm | 2 | +0.000 ± 0.354 |" in text
+    assert "| full | 2 | +0.000 ± 0.707 |" in text
+    assert not any(x.startswith("| base | 2 | +") for x in text.splitlines())
