@@ -58,3 +58,22 @@ def test_heads_ensemble_and_oracle_match_direct_computation() -> None:
     mean = (results["head 0"]["minFDE"] + results["head 1"]["minFDE"]) / 2
     row = next(line for line in text.splitlines() if line.startswith("| mean of the heads |"))
     assert row.split(" | ")[2] == f"{mean:.3f}"
+
+
+def test_module_clusters_the_features_it_is_configured_with() -> None:
+    from proin_pyg.ensemble import kmeans_ensemble
+
+    torch.manual_seed(1)
+    net = ProIn(hist_steps=20, future_steps=30, num_modes=6, hidden=16, lane_attr_dim=4, num_heads=3).eval()
+    batch = next(iter(DataLoader([random_scene(5, 40, seed=s) for s in range(2)], batch_size=2)))
+    with torch.no_grad():
+        out = net(batch)
+    flat_t = out.traj.permute(1, 0, 2, 3, 4).flatten(1, 2)  # [N, 18, F, 2], head-major per agent
+    flat_p = out.prob.permute(1, 0, 2).flatten(1)
+    for features in ("endpoint", "trajectory"):
+        traj, prob = ProInModule(net, ensemble_features=features).eval().predict_modes(batch)
+        want_t, want_p = kmeans_ensemble(flat_t, flat_p, 6, features=features)
+        torch.testing.assert_close(traj, want_t)
+        torch.testing.assert_close(prob, want_p)
+    with pytest.raises(ValueError, match="ensemble_features"):
+        ProInModule(net, ensemble_features="states")

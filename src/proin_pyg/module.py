@@ -28,7 +28,7 @@ from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.checkpoint import CheckpointError, read_checkpoint
 from proin_pyg.checks import (DATA_FIXED_ARGS, network_mismatches, non_finite_inputs, sanitize_inputs,
                               scenario_names)
-from proin_pyg.ensemble import ensemble_heads
+from proin_pyg.ensemble import FEATURES, ensemble_heads
 from proin_pyg.files import atomic_write_text
 from proin_pyg.io.frames import to_world_batched
 from proin_pyg.losses import ProInLoss
@@ -69,6 +69,8 @@ class ProInModule(LightningModule):
         reseed_every_epoch: seed torch/numpy/random with ``seed_everything``'s seed + epoch at the
             start of each training epoch, so shuffling and augmentation of an epoch do not depend
             on what ran before it and a resumed run is identical to an uninterrupted one.
+        ensemble_features: what the self-ensemble's k-means clusters (``num_heads > 1``): the
+            forecasts' ``"endpoint"`` (default) or whole ``"trajectory"`` (:mod:`proin_pyg.ensemble`).
     """
 
     def __init__(
@@ -83,6 +85,7 @@ class ProInModule(LightningModule):
         metrics_dir: str | None = None,
         reseed_every_epoch: bool = True,
         test_plots: int = 3,
+        ensemble_features: Literal["endpoint", "trajectory"] = "endpoint",
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["model", "loss"])
@@ -95,6 +98,9 @@ class ProInModule(LightningModule):
         self.weight_decay = weight_decay
         self.metrics_dir = metrics_dir
         self.reseed_every_epoch = reseed_every_epoch
+        if ensemble_features not in FEATURES:
+            raise ValueError(f"ensemble_features must be one of {FEATURES}, got {ensemble_features!r}")
+        self.ensemble_features = ensemble_features
         self.val_metrics = forecasting_metric_collection(miss_threshold=miss_threshold).clone(prefix="val_")
         self.test_metrics = forecasting_metric_collection(miss_threshold=miss_threshold).clone(prefix="test_")
         self.test_branches = BranchStats(num_modes=int(getattr(model, "num_modes", 6)))
@@ -190,7 +196,7 @@ class ProInModule(LightningModule):
         out = self.model(batch)
         if out.traj.shape[0] == 1:
             return out.traj[0], out.prob[0]
-        return ensemble_heads(out.traj, out.prob, num_modes=out.traj.shape[2])
+        return ensemble_heads(out.traj, out.prob, num_modes=out.traj.shape[2], features=self.ensemble_features)
 
     def _bad_batch(self, batch: HeteroData, where: str) -> bool:
         bad = non_finite_inputs(batch)
