@@ -21,7 +21,7 @@ from torch import Tensor
 
 from proin_pyg.checkpoint import read_checkpoint
 from proin_pyg.data.datamodule import ScenarioDataModule
-from proin_pyg.ensemble import ensemble_heads
+from proin_pyg.ensemble import ensemble_heads, flatten_heads
 from proin_pyg.metrics import forecasting_metrics
 from proin_pyg.module import ProInModule, focal_predictions
 
@@ -55,8 +55,7 @@ def evaluate(module: ProInModule, loader: Sequence) -> dict[str, dict[str, float
             traj, prob = ensemble_heads(out.traj, out.prob, num_modes=k, features=features)
             traj, prob, _ = focal_predictions(batch, traj, prob)
             add(f"k-means ({features})", _scores(traj[valid], prob[valid], y[valid], k))
-        flat_t = out.traj.permute(1, 0, 2, 3, 4).flatten(1, 2)
-        flat_p = out.prob.permute(1, 0, 2).flatten(1)
+        flat_t, flat_p = flatten_heads(out.traj, out.prob)
         traj, prob, _ = focal_predictions(batch, flat_t, flat_p)
         add(f"oracle over {heads * k}", _scores(traj[valid], prob[valid], y[valid], heads * k))
     return {row: {key: float(torch.cat(v).mean()) for key, v in d.items()} for row, d in sums.items()}

@@ -147,6 +147,13 @@ def _finalise(traj: Tensor, prob: Tensor, x: Tensor, centres: Tensor, labels: Te
     return mean_traj, out_prob
 
 
+def flatten_heads(traj: Tensor, prob: Tensor) -> tuple[Tensor, Tensor]:
+    """``traj [H, N, K, F, 2]``, ``prob [H, N, K]`` -> every agent's H·K candidates, head-major:
+    ``[N, H*K, F, 2]``, ``[N, H*K]``."""
+    h, n, k, f, _ = traj.shape
+    return traj.permute(1, 0, 2, 3, 4).reshape(n, h * k, f, 2), prob.permute(1, 0, 2).reshape(n, h * k)
+
+
 def ensemble_heads(traj: Tensor, prob: Tensor, num_modes: int = 6, iters: int = 50,
                    features: str = "endpoint") -> tuple[Tensor, Tensor]:
     """Network output layout ``traj [H, N, K, F, 2]``, ``prob [H, N, K]`` -> ``[N, K', F, 2]``, ``[N, K']``.
@@ -154,9 +161,8 @@ def ensemble_heads(traj: Tensor, prob: Tensor, num_modes: int = 6, iters: int = 
     With H = 1 and ``num_modes == K`` the clustering is skipped and the head is returned as is
     (sorted by probability, no clustering needed).
     """
-    h, n, k, f, _ = traj.shape
-    flat_t = traj.permute(1, 0, 2, 3, 4).reshape(n, h * k, f, 2)
-    flat_p = prob.permute(1, 0, 2).reshape(n, h * k)
+    h, _, k, _, _ = traj.shape
+    flat_t, flat_p = flatten_heads(traj, prob)
     if h * k == num_modes:
         p = flat_p / flat_p.sum(1, keepdim=True).clamp_min(1e-30)
         p, order = p.sort(dim=1, descending=True, stable=True)
