@@ -234,15 +234,21 @@ def paired_lines(results: dict[str, dict[int, dict[str, Any]]], key: str = "test
         if label == reference or not seeds:
             continue
         diffs = [float(runs[s][key]) - float(results[reference][s][key]) for s in seeds]
-        if len(diffs) == 1:
-            lines.append(f"| {label} | 1 | {diffs[0]:+.3f} | — | one pair: no interval |")
-            continue
-        mean, std = statistics.mean(diffs), statistics.stdev(diffs)
-        half = T975.get(len(diffs) - 1, 1.96) * std / math.sqrt(len(diffs))
-        verdict = "noise" if mean - half <= 0.0 <= mean + half else ("better" if mean < 0 else "worse")
-        lines.append(f"| {label} | {len(diffs)} | {mean:+.3f} ± {std:.3f} | "
-                     f"[{mean - half:+.3f}, {mean + half:+.3f}] | {verdict} |")
+        lines.append(f"| {label} | {len(diffs)} | " + " | ".join(paired_cells(diffs)) + " |")
     return lines
+
+
+def paired_cells(diffs: Sequence[float]) -> tuple[str, str, str]:
+    """Paired differences (negative is better) as (mean ± std, 95 % t interval, verdict) cells.
+
+    A difference whose interval holds 0 is noise; one pair has no interval.
+    """
+    if len(diffs) == 1:
+        return f"{diffs[0]:+.3f}", "—", "one pair: no interval"
+    mean, std = statistics.mean(diffs), statistics.stdev(diffs)
+    half = T975.get(len(diffs) - 1, 1.96) * std / math.sqrt(len(diffs))
+    verdict = "noise" if mean - half <= 0.0 <= mean + half else ("better" if mean < 0 else "worse")
+    return f"{mean:+.3f} ± {std:.3f}", f"[{mean - half:+.3f}, {mean + half:+.3f}]", verdict
 
 
 def collect(out: Path, rows: Sequence[Row], seeds: Sequence[int]) -> dict[str, dict[int, dict[str, Any]]]:

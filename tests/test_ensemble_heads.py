@@ -77,3 +77,39 @@ def test_module_clusters_the_features_it_is_configured_with() -> None:
         torch.testing.assert_close(prob, want_p)
     with pytest.raises(ValueError, match="ensemble_features"):
         ProInModule(net, ensemble_features="states")
+
+
+def _rows(heads_fde: list[float], endpoint: float, trajectory: float) -> dict[str, dict[str, float]]:
+    """One checkpoint's rows with every metric set to the row's minFDE (enough to check the arithmetic)."""
+    rows = {f"head {h}": fde for h, fde in enumerate(heads_fde)}
+    rows |= {"k-means (endpoint)": endpoint, "k-means (trajectory)": trajectory, "oracle over 12": 1.0}
+    return {row: {key: value for key in heads.KEYS} for row, value in rows.items()}
+
+
+def test_summary_over_checkpoints_pairs_the_clusterings() -> None:
+    per_ckpt = [_rows([3.0, 2.0], 2.9, 2.8), _rows([2.6, 2.8], 2.7, 2.5), _rows([2.2, 2.4], 2.4, 2.25)]
+    text = heads.format_summary(per_ckpt)
+    lines = text.splitlines()
+    # best head per checkpoint: 2.0, 2.6, 2.2 -> mean 2.267, sample std 0.306
+    best = next(x for x in lines if x.startswith("| best head |"))
+    assert best.split(" | ")[1] == "2.267 ± 0.306"
+    mean_heads = next(x for x in lines if x.startswith("| mean of the heads |"))
+    assert mean_heads.split(" | ")[1] == "2.500 ± 0.200"  # 2.5, 2.7, 2.3
+    # trajectory - endpoint: -0.1, -0.2, -0.15 -> mean -0.15, std 0.05, t(2) half 4.303 * 0.05 / sqrt 3 = 0.124
+    paired = next(x for x in lines if x.startswith("| minFDE | 3 |"))
+    assert "-0.150 ± 0.050 | [-0.274, -0.026] | better" in paired
+    assert paired.endswith("-0.100, -0.200, -0.150 |")
+    # the same rows with one checkpoint's clusterings swapped: the interval holds 0
+    per_ckpt[2] = _rows([2.2, 2.4], 2.25, 2.4)
+    swapped = next(x for x in heads.format_summary(per_ckpt).splitlines() if x.startswith("| minFDE | 3 |"))
+    assert "| noise |" in swapped
+
+
+def test_json_is_written_whole(tmp_path: Path) -> None:
+    out = tmp_path / "heads.json"
+    payload = {"a.ckpt": _rows([2.0], 2.1, 2.2)}
+    heads._write_json(out, payload)
+    import json
+
+    assert json.loads(out.read_text()) == payload
+    assert [p.name for p in tmp_path.iterdir()] == ["heads.json"]
