@@ -136,16 +136,21 @@ def bench_train(model: ProIn, batch: HeteroData, iters: int, amp: bool = False) 
     times = []
     for it in range(iters + 1):
         t0 = _now()
-        with _autocast(amp, batch["agent"].x.device):
-            out = model(batch)
-        valid = batch["agent"].y_valid[None, :, None, :, None]
-        loss = ((out.traj - batch["agent"].y[None, :, None]).abs() * valid).mean() + out.logits.mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        train_step(model, opt, batch, amp)
         if it:  # first iteration is warm-up
             times.append(_now() - t0)
     return batch.num_graphs / statistics.median(times), batch.num_graphs / min(times)
+
+
+def train_step(model: ProIn, opt: torch.optim.Optimizer, batch: HeteroData, amp: bool = False) -> None:
+    """One forward + backward + optimiser step on an L1 trajectory loss plus the mean logit."""
+    with _autocast(amp, batch["agent"].x.device):
+        out = model(batch)
+    valid = batch["agent"].y_valid[None, :, None, :, None]
+    loss = ((out.traj - batch["agent"].y[None, :, None]).abs() * valid).mean() + out.logits.mean()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
 
 
 @torch.inference_mode()  # as `lightning predict` / `test` and `proin forecast` run the network

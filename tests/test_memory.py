@@ -159,3 +159,53 @@ def test_loaders_pin_memory_when_training_on_cuda(generated_root: Path, device: 
                              pin_memory=configured)
     dm.trainer = SimpleNamespace(strategy=SimpleNamespace(root_device=torch.device(device)))
     assert dm.val_dataloader().pin_memory is want
+
+
+# A trainer that frees 128 MB of activations, forks a loader worker (which runs the loaders'
+# worker_init_fn), then writes that memory again (the next step); the worker reports its private
+# memory. Without the trim the worker is left holding the old copy of every rewritten page.
+_FORKED_WORKER = r"""
+import ctypes, os, sys
+import proin_pyg.data.datamodule as datamodule
+from proin_pyg.memory import keep_freed_memory
+if sys.argv[1] == "no-trim":
+    datamodule.release_free_heap = lambda: False
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+libc.free.argtypes, libc.memset.argtypes = [ctypes.c_void_p], [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]
+def private_mb():
+    line = next(x for x in open("/proc/self/smaps_rollup") if x.startswith("Private_Dirty"))
+    return int(line.split()[1]) / 1024
+def step(value):
+    blocks = [libc.malloc(4 << 20) for _ in range(32)]
+    for b in blocks: libc.memset(b, value, 4 << 20)
+    for b in blocks: libc.free(b)
+keep_freed_memory()
+step(1)
+ready_r, ready_w = os.pipe(); go_r, go_w = os.pipe(); out_r, out_w = os.pipe()
+if os.fork() == 0:
+    datamodule.EpochWorkerInit(lambda: (0, 0))(0)
+    os.write(ready_w, b"r"); os.read(go_r, 1)
+    os.write(out_w, str(private_mb()).encode()); os._exit(0)
+os.read(ready_r, 1); step(2); os.write(go_w, b"g")
+print(os.read(out_r, 64).decode())
+"""
+
+
+@pytest.mark.skipif(not GLIBC or not Path("/proc/self/smaps_rollup").is_file(), reason="glibc Linux, /proc")
+def test_loader_workers_do_not_keep_the_trainers_rewritten_heap() -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop("MALLOC_MMAP_THRESHOLD_", None)
+    private = {}
+    for arm in ("trim", "no-trim"):
+        run = subprocess.run([sys.executable, "-c", _FORKED_WORKER, arm], capture_output=True, text=True, env=env)
+        assert run.returncode == 0, run.stderr
+        private[arm] = float(run.stdout.split()[-1])
+    assert private["no-trim"] > 100  # the 128 MB the trainer rewrote stayed with the worker
+    assert private["trim"] < private["no-trim"] - 100
+
+
+def test_release_free_heap_only_on_glibc(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert memory.release_free_heap() is GLIBC
+    monkeypatch.setattr(memory, "malloc_in_use", lambda: "jemalloc")
+    assert memory.release_free_heap() is False

@@ -19,7 +19,7 @@ import ctypes.util
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple, Optional, Sequence
+from typing import TYPE_CHECKING, Callable, NamedTuple, Optional, Sequence
 
 if TYPE_CHECKING:
     import torch
@@ -73,13 +73,39 @@ def keep_freed_memory(threshold: int = 1 << 30) -> bool:
     if "MALLOC_MMAP_THRESHOLD_" in os.environ or \
             "glibc.malloc.mmap_threshold" in os.environ.get("GLIBC_TUNABLES", ""):
         return False
-    if malloc_in_use() != "glibc":
-        return False
-    try:
-        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
-    except (OSError, AttributeError):
+    mallopt = _glibc_function("mallopt")
+    if mallopt is None:
         return False
     return bool(mallopt(M_MMAP_THRESHOLD, threshold)) and bool(mallopt(M_TRIM_THRESHOLD, 2 * threshold))
+
+
+def release_free_heap() -> bool:
+    """Hand the free blocks of glibc's heap back to the system (``malloc_trim(0)``).
+
+    A forked loader worker shares its parent's heap, freed activations included (gigabytes on a
+    CPU job, more with :func:`keep_freed_memory`). Each page the parent writes again (the next
+    step's activations) is copied for the parent, and the worker is left holding the old copy,
+    so without this the worker soon owns a private copy of the parent's heap. Called at worker
+    start, it drops the free pages from the worker's view (the parent keeps its own, and then
+    writes them in place); the worker's resident set is what it uses. Nothing is computed
+    differently. Returns False, changing nothing, where glibc's malloc is not the allocator or
+    ``malloc_trim`` is missing.
+    """
+    malloc_trim = _glibc_function("malloc_trim")
+    if malloc_trim is None:
+        return False
+    malloc_trim(0)
+    return True
+
+
+def _glibc_function(name: str) -> Optional[Callable[..., int]]:
+    """glibc's ``name`` (``mallopt``, ``malloc_trim``) where glibc's malloc serves this process, else None."""
+    if malloc_in_use() != "glibc":
+        return None
+    try:
+        return getattr(ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6"), name)
+    except (OSError, AttributeError):
+        return None
 
 
 def tune_cpu_allocator(device: torch.device) -> bool:

@@ -27,6 +27,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 from torch_geometric.transforms import BaseTransform, Compose
 
+from ..memory import release_free_heap
 from .collate import collate_scenes
 from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
 from .transforms import AddModeNodes, InteractionGraph, RandomFlip, RandomHistoryMask
@@ -73,6 +74,8 @@ class EpochWorkerInit:
     (epoch, global rank) when the workers start: read in the worker (fork) or when the loader
     pickles this object for a spawned worker. With ``persistent_workers`` the workers keep their
     first epoch's seeding for the whole run, so that guarantee then holds only without resuming.
+    It also drops the free heap a forked worker inherits (:func:`proin_pyg.memory.release_free_heap`),
+    so each worker holds what it uses rather than a copy of the trainer's freed activations.
     """
 
     def __init__(self, state_fn: Callable[[], tuple[int, int]]) -> None:
@@ -83,6 +86,7 @@ class EpochWorkerInit:
         return {"state_fn": None, "state": (run_seed(), *self.state_fn())}
 
     def __call__(self, worker_id: int) -> None:
+        release_free_heap()
         seed, epoch, rank = self.state or (run_seed(), *self.state_fn())
         seeds = np.random.SeedSequence([seed, epoch, rank, worker_id]).generate_state(3, dtype=np.uint64)
         torch.manual_seed(int(seeds[0]))
