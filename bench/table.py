@@ -111,10 +111,11 @@ def run_yaml(run_dir: Path, seed: int, root: str, map_dir: str | None) -> str:
             "default_root_dir": str(run_dir),
             "logger": {"class_path": "lightning.pytorch.loggers.CSVLogger",
                        "init_args": {"save_dir": str(run_dir), "name": "logs"}},
-            # no monitor: the test after fit sees the final weights, not a pick on the test split
+            # no monitor: last.ckpt after every epoch (what a resumed run starts from), and the test
+            # after fit sees the final weights, not a pick on the validation split
             "callbacks": [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
-                           "init_args": {"dirpath": str(run_dir / "checkpoints"), "save_last": True,
-                                         "save_top_k": 0}}],
+                           "init_args": {"dirpath": str(run_dir / "checkpoints"), "filename": "last",
+                                         "save_top_k": 1}}],
         },
         "model": {"init_args": {"metrics_dir": str(run_dir)}},
         "data": {"init_args": data},

@@ -16,9 +16,11 @@ trainer:
       init_args:
         monitor: val_brier_minFDE_6
         mode: min
-        save_last: true
         filename: "epoch{epoch:02d}-bminfde{val_brier_minFDE_6:.3f}"
         auto_insert_metric_name: false
+    # last.ckpt after every epoch (for --ckpt_path last); the callback above keeps the best only
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {filename: last, save_top_k: 1}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: epoch}
     - class_path: proin_pyg.viz.PlotCallback

@@ -60,3 +60,71 @@ def test_resume_with_workers_equals_uninterrupted(generated_root: Path, tmp_path
     assert a.keys() == b.keys()
     differ = [name for name in a if not torch.equal(a[name], b[name])]
     assert not differ, differ
+
+
+class _WorseningValidation(pl.LightningModule):
+    """A tiny model whose val_brier_minFDE_6 gets worse every epoch (the best stays epoch 0)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.layer = nn.Linear(2, 1)
+
+    def training_step(self, batch, _):  # noqa: ANN001, ANN201
+        return self.layer(batch[0]).square().mean()
+
+    def validation_step(self, batch, _):  # noqa: ANN001, ANN201
+        self.log("val_brier_minFDE_6", float(self.current_epoch))
+
+    def configure_optimizers(self):  # noqa: ANN201
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+def _checkpoint_callbacks(config: dict, dirpath: Path) -> list[ModelCheckpoint]:
+    """The ModelCheckpoint callbacks a config asks for, writing into ``dirpath``."""
+    return [ModelCheckpoint(**{**entry.get("init_args", {}), "dirpath": str(dirpath)})
+            for entry in config["trainer"]["callbacks"]
+            if entry["class_path"] == "lightning.pytorch.callbacks.ModelCheckpoint"]
+
+
+def _configs() -> dict[str, dict]:
+    import importlib.util
+    import json
+    import sys
+
+    import yaml
+
+    repo = Path(__file__).resolve().parents[1]
+    configs = {p.name: yaml.safe_load(p.read_text()) for p in sorted((repo / "conf").glob("*.yaml"))}
+    spec = importlib.util.spec_from_file_location("bench_table", repo / "bench" / "table.py")
+    table = sys.modules.setdefault("bench_table", importlib.util.module_from_spec(spec))
+    spec.loader.exec_module(table)
+    configs["bench/table.py run"] = json.loads(table.run_yaml(Path("run"), 0, "root", None))
+    return {name: c for name, c in configs.items() if _has_checkpoints(c)}
+
+
+def _has_checkpoints(config: dict) -> bool:
+    callbacks = (config or {}).get("trainer", {}).get("callbacks") or []
+    return any(c.get("class_path", "").endswith("ModelCheckpoint") for c in callbacks)
+
+
+@pytest.mark.parametrize("name", sorted(_configs()))
+def test_last_checkpoint_follows_every_epoch(name: str, tmp_path: Path) -> None:
+    """`--ckpt_path last` resumes from the epoch before the stop, also when validation did not improve
+    (Lightning refreshes a ModelCheckpoint's save_last copy only when that callback saved a checkpoint)."""
+    from torch.utils.data import DataLoader, TensorDataset
+
+    callbacks = _checkpoint_callbacks(_configs()[name], tmp_path)
+    assert callbacks, name
+    seen = []
+
+    class Probe(pl.Callback):
+        def on_train_epoch_start(self, trainer: pl.Trainer, _: pl.LightningModule) -> None:
+            last = tmp_path / "last.ckpt"
+            seen.append(torch.load(last, weights_only=True)["epoch"] if last.is_file() else None)
+
+    loader = DataLoader(TensorDataset(torch.randn(4, 2)), batch_size=2)
+    trainer = pl.Trainer(max_epochs=3, callbacks=[*callbacks, Probe()], logger=False, enable_progress_bar=False,
+                         enable_model_summary=False, num_sanity_val_steps=0)
+    trainer.fit(_WorseningValidation(), loader, loader)
+    assert seen == [None, 0, 1]  # epoch e starts from a last.ckpt written after epoch e - 1
+    assert sorted(p.name for p in tmp_path.glob("*.ckpt"))[-1] == "last.ckpt"
