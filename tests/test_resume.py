@@ -79,14 +79,14 @@ class _WorseningValidation(pl.LightningModule):
         return torch.optim.SGD(self.parameters(), lr=0.1)
 
 
-def _checkpoint_callbacks(config: dict, dirpath: Path) -> list[ModelCheckpoint]:
-    """The ModelCheckpoint callbacks a config asks for, writing into ``dirpath``."""
-    return [ModelCheckpoint(**{**entry.get("init_args", {}), "dirpath": str(dirpath)})
-            for entry in config["trainer"]["callbacks"]
-            if entry["class_path"] == "lightning.pytorch.callbacks.ModelCheckpoint"]
+def _checkpoint_entries(config: dict | None) -> list[dict]:
+    """The ModelCheckpoint entries of a config's ``trainer.callbacks``."""
+    callbacks = (config or {}).get("trainer", {}).get("callbacks") or []
+    return [c for c in callbacks if c.get("class_path") == "lightning.pytorch.callbacks.ModelCheckpoint"]
 
 
-def _configs() -> dict[str, dict]:
+def _configs() -> dict[str, list[dict]]:
+    """{config name: its ModelCheckpoint entries} for every conf/*.yaml with one, and bench/table.py's run yaml."""
     import importlib.util
     import json
     import sys
@@ -95,26 +95,24 @@ def _configs() -> dict[str, dict]:
 
     repo = Path(__file__).resolve().parents[1]
     configs = {p.name: yaml.safe_load(p.read_text()) for p in sorted((repo / "conf").glob("*.yaml"))}
-    spec = importlib.util.spec_from_file_location("bench_table", repo / "bench" / "table.py")
-    table = sys.modules.setdefault("bench_table", importlib.util.module_from_spec(spec))
+    spec = importlib.util.spec_from_file_location("bench_table_for_resume", repo / "bench" / "table.py")
+    table = sys.modules.setdefault(spec.name, importlib.util.module_from_spec(spec))  # dataclasses look it up
     spec.loader.exec_module(table)
     configs["bench/table.py run"] = json.loads(table.run_yaml(Path("run"), 0, "root", None))
-    return {name: c for name, c in configs.items() if _has_checkpoints(c)}
+    return {name: entries for name, c in configs.items() if (entries := _checkpoint_entries(c))}
 
 
-def _has_checkpoints(config: dict) -> bool:
-    callbacks = (config or {}).get("trainer", {}).get("callbacks") or []
-    return any(c.get("class_path", "").endswith("ModelCheckpoint") for c in callbacks)
+CHECKPOINTING = _configs()
 
 
-@pytest.mark.parametrize("name", sorted(_configs()))
+@pytest.mark.parametrize("name", sorted(CHECKPOINTING))
 def test_last_checkpoint_follows_every_epoch(name: str, tmp_path: Path) -> None:
-    """`--ckpt_path last` resumes from the epoch before the stop, also when validation did not improve
-    (Lightning refreshes a ModelCheckpoint's save_last copy only when that callback saved a checkpoint)."""
+    """A run resumed from its last.ckpt starts from the epoch before the stop, also when validation did not
+    improve (Lightning refreshes a ModelCheckpoint's save_last copy only when that callback saved a checkpoint)."""
     from torch.utils.data import DataLoader, TensorDataset
 
-    callbacks = _checkpoint_callbacks(_configs()[name], tmp_path)
-    assert callbacks, name
+    callbacks = [ModelCheckpoint(**{**entry.get("init_args", {}), "dirpath": str(tmp_path)})
+                 for entry in CHECKPOINTING[name]]
     seen = []
 
     class Probe(pl.Callback):
