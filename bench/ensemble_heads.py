@@ -103,7 +103,8 @@ def format_summary(per_ckpt: Sequence[dict[str, dict[str, float]]]) -> str:
     for row in rows:
         lines.append(f"| {row} | " + " | ".join(cell([t[row][key] for t in tables]) for key in KEYS) + " |")
     lines += ["", "k-means (trajectory) minus k-means (endpoint), same heads (paired; negative is better):", "",
-              "| metric | pairs | mean ± std | 95 % interval | verdict | per checkpoint |", "|---" * 6 + "|"]
+              "| metric | pairs | mean ± std | 95 % interval | detectable (80 % power) | verdict | per checkpoint |",
+              "|---" * 7 + "|"]
     for key in KEYS:
         diffs = [t["k-means (trajectory)"][key] - t["k-means (endpoint)"][key] for t in tables]
         each = ", ".join(f"{d:+.3f}" for d in diffs)

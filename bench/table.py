@@ -16,8 +16,11 @@ overrides it was started with and refuses to continue under others. ``OUT`` must
 folder this script made (``OUT/TABLE.json``). The table (markdown, also ``OUT/table.md``): per row
 the mean ± sample std over seeds and the per-seed values, then Table III's per-branch FDE / hit
 rate (branches sorted by FDE in each run, then averaged over seeds rank by rank), then each row
-minus the ``full`` row (or ``--reference LABEL``) on the same seeds (paired), with a 95 % t interval
-and "noise" where it holds 0.
+minus the ``full`` row (or ``--reference LABEL``) on the same seeds (paired; minFDE_6, brier-minFDE_6
+and MR_6), with a 95 % t interval, the smallest effect the pairs could detect at 80 % power, and
+"undetermined at this power" where the interval holds 0 (``proin_pyg.paired``). Each run records the
+machine it ran on (``machine.json``: CPU model, cores, torch build); a seed whose two runs ran on
+different machines is reported apart, not paired.
 ``--report`` runs nothing and prints the table of what OUT holds, e.g. after two invocations ran
 side by side (one thread each: ``OMP_NUM_THREADS=1``) on disjoint rows or seeds of one OUT.
 """
@@ -35,6 +38,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from proin_pyg.paired import paired
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
@@ -150,6 +155,7 @@ def execute(run_dir: Path, args: list[str], record: dict[str, Any], seed: int, r
     else:
         _write_text(asked, json.dumps(record, indent=1) + "\n")
     _write_text(run_dir / "run.yaml", run_yaml(run_dir, seed, root, map_dir))
+    record_machine(run_dir)
     last = run_dir / "checkpoints" / "last.ckpt"
     full = args + (["--ckpt_path", str(last)] if last.is_file() else [])
     code = runner(full, run_dir / "fit.log")
@@ -184,7 +190,12 @@ def _by_fde(metrics: dict[str, Any]) -> list[tuple[float, float]]:
     return sorted(pairs, key=lambda p: (p[0] is None or math.isnan(p[0]), p[0] or 0.0))
 
 
-def format_table(results: dict[str, dict[int, dict[str, Any]]], reference: str = "full") -> str:
+#: the metrics paired against the reference row (minFDE_6, brier-minFDE_6: what eq:cls mostly moves, MR_6)
+PAIRED = ("test_minFDE_6", "test_brier_minFDE_6", "test_MR_6")
+
+
+def format_table(results: dict[str, dict[int, dict[str, Any]]], reference: str = "full",
+                 machines: dict[str, dict[int, Any]] | None = None) -> str:
     """Markdown: one line per row with mean ± std and per-seed values, the branch table, then
     each row minus ``reference`` on the same seeds."""
     lines = ["| row | seeds | " + " | ".join(t for _, t, _ in COLUMNS) + " | minFDE_6 per seed |",
@@ -211,45 +222,99 @@ def format_table(results: dict[str, dict[int, dict[str, Any]]], reference: str =
                 mean_fde = f"{statistics.mean(fde):.2f}" if fde else "—"
                 cells.append(f"{mean_fde}/{statistics.mean(hit):.1f}")
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    return "\n".join(lines + paired_lines(results, reference=reference))
-
-
-#: two-sided 95 % Student t quantiles by degrees of freedom (n - 1); 1.96 beyond
-T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+    for key in PAIRED:
+        lines += paired_lines(results, key, reference, machines)
+    return "\n".join(lines)
 
 
 def paired_lines(results: dict[str, dict[int, dict[str, Any]]], key: str = "test_minFDE_6",
-                 reference: str = "full") -> list[str]:
-    """Each row minus ``reference`` on the seeds both have: mean ± std, 95 % interval, verdict.
+                 reference: str = "full", machines: dict[str, dict[int, Any]] | None = None
+                 ) -> list[str]:
+    """Each row minus ``reference`` on the seeds both have: mean ± std, 95 % interval, the effect
+    the pairs could detect (80 % power), verdict.
 
     The arms are paired by seed (same data order, same initial draw where shapes agree), so the
     per-seed difference cancels the seed's own luck; a difference whose 95 % t interval holds 0 is
-    reported as noise.
+    undetermined at this power. With ``machines`` (label -> seed -> fingerprint), a seed whose two
+    runs ran on different machines is left out of the pairs and named (same-seed runs differ by
+    about 0.1 m across machines).
     """
     if reference not in results or len(results) < 2:
         return []
-    lines = ["", f"{key} minus {reference}'s on the same seed (paired; negative is better):", "",
-             "| row | pairs | mean ± std | 95 % interval | verdict |", "|---|---|---|---|---|"]
+    scale = next((sc for k, _, sc in COLUMNS if k == key), 1.0)
+    unit = " (in %)" if scale == 100.0 else ""
+    lines = ["", f"{key}{unit} minus {reference}'s on the same seed (paired; negative is better):", "",
+             "| row | pairs | mean ± std | 95 % interval | detectable (80 % power) | verdict |",
+             "|---|---|---|---|---|---|"]
+    apart: list[str] = []
     for label, runs in results.items():
         seeds = sorted(set(runs) & set(results[reference]))
         if label == reference or not seeds:
             continue
-        diffs = [float(runs[s][key]) - float(results[reference][s][key]) for s in seeds]
+        if machines is not None:
+            crossed = [s for s in seeds if not same_machine(machines.get(label, {}).get(s),
+                                                             machines.get(reference, {}).get(s))]
+            apart += [f"{label} seed {s}" for s in crossed]
+            seeds = [s for s in seeds if s not in crossed]
+            if not seeds:
+                continue
+        diffs = [scale * (float(runs[s][key]) - float(results[reference][s][key])) for s in seeds]
         lines.append(f"| {label} | {len(diffs)} | " + " | ".join(paired_cells(diffs)) + " |")
+    if apart:
+        lines += ["", "Reported apart (the two runs of the seed ran on different machines): "
+                  + ", ".join(apart) + "."]
     return lines
 
 
-def paired_cells(diffs: Sequence[float]) -> tuple[str, str, str]:
-    """Paired differences (negative is better) as (mean ± std, 95 % t interval, verdict) cells.
-
-    A difference whose interval holds 0 is noise; one pair has no interval.
-    """
+def paired_cells(diffs: Sequence[float]) -> tuple[str, str, str, str]:
+    """Paired differences (negative is better) as (mean ± std, 95 % t interval, detectable effect,
+    verdict) cells (:func:`proin_pyg.paired.paired`); one pair has no interval."""
     if len(diffs) == 1:
-        return f"{diffs[0]:+.3f}", "—", "one pair: no interval"
-    mean, std = statistics.mean(diffs), statistics.stdev(diffs)
-    half = T975.get(len(diffs) - 1, 1.96) * std / math.sqrt(len(diffs))
-    verdict = "noise" if mean - half <= 0.0 <= mean + half else ("better" if mean < 0 else "worse")
-    return f"{mean:+.3f} ± {std:.3f}", f"[{mean - half:+.3f}, {mean + half:+.3f}]", verdict
+        return f"{diffs[0]:+.3f}", "—", "—", "one pair: no interval"
+    summary = paired(diffs)
+    return (f"{summary.mean:+.3f} ± {summary.std:.3f}", f"[{summary.low:+.3f}, {summary.high:+.3f}]",
+            f"≥ {summary.detectable:.3f}", summary.verdict)
+
+
+# ---- the machine a run ran on ----------------------------------------------------------------
+
+def fingerprint() -> dict[str, Any]:
+    """CPU model, core count and torch build of this machine (what makes same-seed runs differ)."""
+    import platform
+
+    import torch
+
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "torch": torch.__version__,
+            "torch_cuda": torch.version.cuda, "python": platform.python_version()}
+
+
+def same_machine(a: Any, b: Any) -> bool:
+    """Whether two runs' ``machine.json`` records name one machine; a run without a record (older
+    runs) pairs with anything, a run resumed on another machine with nothing."""
+    if a is None or b is None:
+        return True
+    return bool(a.get("machine")) and not a.get("resumed_elsewhere") and not b.get("resumed_elsewhere") \
+        and a["machine"] == b["machine"]
+
+
+def record_machine(run_dir: Path) -> None:
+    """Write ``machine.json`` at a run's start; a resume on another machine is noted in it."""
+    path, here = run_dir / "machine.json", fingerprint()
+    if not path.is_file():
+        _write_text(path, json.dumps({"machine": here}, indent=1) + "\n")
+        return
+    record = json.loads(path.read_text())
+    if record.get("machine") != here and here not in record.get("resumed_elsewhere", []):
+        record.setdefault("resumed_elsewhere", []).append(here)
+        _write_text(path, json.dumps(record, indent=1) + "\n")
 
 
 def collect(out: Path, rows: Sequence[Row], seeds: Sequence[int]) -> dict[str, dict[int, dict[str, Any]]]:
@@ -260,6 +325,17 @@ def collect(out: Path, rows: Sequence[Row], seeds: Sequence[int]) -> dict[str, d
             if path.is_file():
                 results.setdefault(row.label, {})[seed] = json.loads(path.read_text())
     return results
+
+
+def collect_machines(out: Path, rows: Sequence[Row], seeds: Sequence[int]) -> dict[str, dict[int, Any]]:
+    """label -> seed -> the run's ``machine.json`` record (runs without one are left out)."""
+    machines: dict[str, dict[int, Any]] = {}
+    for row in rows:
+        for seed in seeds:
+            path = out / row.label / f"seed{seed}" / "machine.json"
+            if path.is_file():
+                machines.setdefault(row.label, {})[seed] = json.loads(path.read_text())
+    return machines
 
 
 def run_table(base: Path, rows: Sequence[Row], seeds: Sequence[int], out: Path, root: str,
@@ -285,7 +361,7 @@ def run_table(base: Path, rows: Sequence[Row], seeds: Sequence[int], out: Path, 
             print(f"{row.label} seed {seed}: {status}", flush=True)
             if status.startswith("failed"):
                 failures.append(f"{row.label} seed {seed}: {status}")
-    table = format_table(collect(out, rows, seeds), reference=reference)
+    table = format_table(collect(out, rows, seeds), reference, collect_machines(out, rows, seeds))
     if not dry_run:
         _write_text(out / "table.md", table + "\n")
     return table, failures
@@ -326,7 +402,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise FileNotFoundError(f"no config file {path}")
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.report:
-        text = format_table(collect(args.out, rows, seeds), reference=args.reference)
+        text = format_table(collect(args.out, rows, seeds), args.reference,
+                            collect_machines(args.out, rows, seeds))
         print(text)
         return 0
     if args.av1_3k:

@@ -43,7 +43,7 @@ model:
         laneconv_layers: 3
         num_heads: 1              # 8 for the self-ensemble: conf/av2_ensemble.yaml
         zero_init_residual: true  # each M2A/A2A stage starts as the identity (docs/choices.md)
-        detach_scores: true       # score head on detached inputs, LaneGCN's reading (issue 16: docs/choices.md)
+        detach_scores: offsets    # score head on detached offsets, attached mode features (issue 26: docs/choices.md)
         kernels: auto             # fused on CPU, reference (plain PyG layers) elsewhere (docs/performance.md)
         # memory-lean training (same results, ~10 % more compute): add -c conf/lean.yaml
     lr_schedule: [[0, 0.001], [32, 0.0001], [34, 0.001], [80, 0.0001]]

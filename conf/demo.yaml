@@ -38,7 +38,7 @@ model:
         # taken from the data section (proin_pyg.cli links them; set each once, there)
         hidden: 64
         zero_init_residual: true  # each M2A/A2A stage starts as the identity (docs/choices.md)
-        detach_scores: true       # score head on detached inputs, LaneGCN's reading (issue 16: docs/choices.md)
+        detach_scores: offsets    # score head on detached offsets, attached mode features (issue 26: docs/choices.md)
         kernels: auto             # fused on CPU, reference (plain PyG layers) elsewhere (docs/performance.md)
     # the paper's two stages, compressed: stage 1 on epochs 0-2, stage 2 on 3-7; with ~400 steps in
     # all (not the paper's ~500k) a higher learning rate, 3e-3, then 3e-4 for the last epoch

@@ -148,13 +148,18 @@ def test_experiment_overlays_compose_with_the_dataset_configs(dataset: str, monk
                 "-c", str(CONF / "experiments" / "a2a_self_loops.yaml"))
     graph = cli.datamodule.interaction_transforms()[0]
     assert graph.a2a_self_loops is True and graph.a2a_radius == 100.0
-    # the dataset configs detach the score head's inputs (issue 16); the overlay gives the other arm
+    # the dataset configs detach the score head's offsets (issue 26); the overlays give the three arms
     cli = build(monkeypatch, tmp_path, "-c", str(CONF / f"{dataset}.yaml"))
-    assert all(decoder.detach_scores for decoder in cli.model.model.decoders)
+    assert [decoder.detach_scores for decoder in cli.model.model.decoders] == ["offsets"]
+    for arm in ("none", "offsets", "all"):
+        cli = build(monkeypatch, tmp_path, "-c", str(CONF / f"{dataset}.yaml"),
+                    "-c", str(CONF / "experiments" / f"detach_scores_{arm}.yaml"))
+        assert cli.model.model.init_args["detach_scores"] == arm
+        assert [decoder.detach_scores for decoder in cli.model.model.decoders] == [arm]
+    # an older config's boolean still reads
     cli = build(monkeypatch, tmp_path, "-c", str(CONF / f"{dataset}.yaml"),
-                "-c", str(CONF / "experiments" / "attached_scores.yaml"))
-    assert cli.model.model.init_args["detach_scores"] is False
-    assert not any(decoder.detach_scores for decoder in cli.model.model.decoders)
+                "--model.init_args.model.init_args.detach_scores", "true")
+    assert [decoder.detach_scores for decoder in cli.model.model.decoders] == ["all"]
 
 
 @pytest.mark.parametrize("dataset", ["av1", "av2"])

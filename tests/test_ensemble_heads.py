@@ -97,12 +97,12 @@ def test_summary_over_checkpoints_pairs_the_clusterings() -> None:
     assert mean_heads.split(" | ")[1] == "2.500 ± 0.200"  # 2.5, 2.7, 2.3
     # trajectory - endpoint: -0.1, -0.2, -0.15 -> mean -0.15, std 0.05, t(2) half 4.303 * 0.05 / sqrt 3 = 0.124
     paired = next(x for x in lines if x.startswith("| minFDE | 3 |"))
-    assert "-0.150 ± 0.050 | [-0.274, -0.026] | better" in paired
+    assert "-0.150 ± 0.050 | [-0.274, -0.026] | ≥ 0.163 | better" in paired
     assert paired.endswith("-0.100, -0.200, -0.150 |")
     # the same rows with one checkpoint's clusterings swapped: the interval holds 0
     per_ckpt[2] = _rows([2.2, 2.4], 2.25, 2.4)
     swapped = next(x for x in heads.format_summary(per_ckpt).splitlines() if x.startswith("| minFDE | 3 |"))
-    assert "| noise |" in swapped
+    assert "| undetermined at this power |" in swapped
 
 
 def test_json_is_written_whole(tmp_path: Path) -> None:

@@ -128,19 +128,32 @@ def test_every_parameter_gets_a_gradient(kernels):
     assert not missing
 
 
-def test_detached_scores_train_only_the_score_head():
+@pytest.mark.parametrize("mode", ["none", "offsets", "all", True, False])
+def test_detach_scores_chooses_what_eq_cls_trains(mode):
+    """A loss on the scores alone (as eq:cls): ``all`` reaches only the score MLP; ``offsets``
+    also the trunk through the mode features but not the trajectory MLPs; ``none`` every module."""
     data = scene()
-    for detach in (False, True):
-        model = small_model(detach_scores=detach).train()
-        model(data).logits.square().sum().backward()  # a loss on the scores alone (as eq:cls)
-        reached = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
-        outside = {n for n in reached if ".score." not in n}
-        assert any(".score." in n for n in reached)
-        assert (not outside) == detach, sorted(outside)[:3]
-    # same forward values either way
-    plain, detached = small_model()(data), small_model(detach_scores=True)(data)
-    torch.testing.assert_close(plain.logits, detached.logits)
-    torch.testing.assert_close(plain.traj, detached.traj)
+    model = small_model(detach_scores=mode).train()
+    model(data).logits.square().sum().backward()
+    reached = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    traj = {n for n in reached if ".traj." in n}
+    trunk = {n for n in reached if n.startswith(("agent_encoder.", "m2a_s.")) or ".branches." in n}
+    assert any(".score." in n for n in reached)
+    expected = {"none": (True, True), "offsets": (False, True), "all": (False, False)}
+    read = {True: "all", False: "none"}.get(mode, mode)  # booleans of older configs
+    assert (bool(traj), bool(trunk)) == expected[read], (sorted(traj)[:2], sorted(trunk)[:2])
+    assert model.init_args["detach_scores"] == read
+    # same forward values whatever is detached
+    torch.manual_seed(0)
+    plain = small_model()
+    torch.manual_seed(0)
+    other = small_model(detach_scores=mode)
+    torch.testing.assert_close(plain(data).logits, other(data).logits)
+
+
+def test_detach_scores_refuses_an_unknown_value():
+    with pytest.raises(ValueError, match="detach_scores must be one of"):
+        small_model(detach_scores="trunk")
 
 
 @pytest.mark.parametrize("kernels", ["reference", "fused"])

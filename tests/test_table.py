@@ -48,8 +48,10 @@ def test_two_rows_two_seeds_then_resume(generated_root: Path, tmp_path: Path) ->
     assert metrics["one_stage", 0] != metrics["one_stage", 1]  # the seed reached the run
     assert (out / "table.md").read_text() == text + "\n"
     assert "Per-branch FDE / hit rate" in text
-    # each row in the main table and in Table III; one_stage also minus full on the same seeds
-    assert [sum(x.startswith(f"| {r} |") for x in text.splitlines()) for r in ("one_stage", "full")] == [3, 2]
+    # each row in the main table and in Table III; one_stage also minus full on the same seeds, for
+    # minFDE_6, brier-minFDE_6 and MR_6; both runs of a seed recorded this machine, so both pair
+    assert [sum(x.startswith(f"| {r} |") for x in text.splitlines()) for r in ("one_stage", "full")] == [5, 2]
+    assert "Reported apart" not in text and (out / "full" / "seed0" / "machine.json").is_file()
     diffs = [metrics["one_stage", s]["test_minFDE_6"] - metrics["full", s]["test_minFDE_6"] for s in (0, 1)]
     paired = next(x for x in text.splitlines() if x.startswith("| one_stage | 2 | ") and "[" in x)
     assert f"{np.mean(diffs):+.3f} ± {np.std(diffs, ddof=1):.3f}" in paired
@@ -106,10 +108,11 @@ def test_paired_differences_and_their_verdicts() -> None:
                "single": {1: run(2.0)}}
     lines = table.paired_lines(results)
     # "same": mean 0, std 0.1, half width 4.303 * 0.1 / sqrt(3) = 0.248
-    assert "| same | 3 | +0.000 ± 0.100 | [-0.248, +0.248] | noise |" in lines
-    # "worse": mean 0.5333, std 0.0577, half width 4.303 * 0.05774 / sqrt(3) = 0.1434
-    assert "| worse | 3 | +0.533 ± 0.058 | [+0.390, +0.677] | worse |" in lines
-    assert "| single | 1 | -1.000 | — | one pair: no interval |" in lines
+    # detectable at 80 % power with 3 pairs: 3.264 pair SDs (non-central t) = 0.326
+    assert "| same | 3 | +0.000 ± 0.100 | [-0.248, +0.248] | ≥ 0.326 | undetermined at this power |" in lines
+    # "worse": mean 0.5333, std 0.0577, half width 4.303 * 0.05774 / sqrt(3) = 0.1434; 3.264 * 0.0577 = 0.188
+    assert "| worse | 3 | +0.533 ± 0.058 | [+0.390, +0.677] | ≥ 0.188 | worse |" in lines
+    assert "| single | 1 | -1.000 | — | — | one pair: no interval |" in lines
     assert not any(x.startswith("| full |") for x in lines)
     assert table.paired_lines({"same": results["same"]}) == []  # no reference row, no section
 
@@ -140,3 +143,28 @@ def test_report_pairs_against_the_named_reference(tmp_path: Path, capsys: pytest
     assert "| arm | 2 | +0.000 ± 0.354 |" in text
     assert "| full | 2 | +0.000 ± 0.707 |" in text
     assert not any(x.startswith("| base | 2 | +") for x in text.splitlines())
+
+
+def test_seeds_run_on_different_machines_are_reported_apart() -> None:
+    def run(fde: float) -> dict[str, float]:
+        return {"test_minFDE_6": fde, "test_brier_minFDE_6": fde, "test_MR_6": 0.0, "test_minADE_6": fde}
+
+    here, there = {"machine": {"cpu": "A", "cores": 2}}, {"machine": {"cpu": "B", "cores": 2}}
+    results = {"full": {0: run(2.0), 1: run(3.0), 2: run(2.5)}, "arm": {0: run(2.1), 1: run(2.9), 2: run(9.0)}}
+    machines = {"full": {0: here, 1: here, 2: here}, "arm": {0: here, 1: here, 2: there}}
+    lines = table.paired_lines(results, machines=machines)
+    assert any(x.startswith("| arm | 2 | +0.000 ± 0.141 |") for x in lines)  # seed 2 left out
+    assert lines[-1] == "Reported apart (the two runs of the seed ran on different machines): arm seed 2."
+    resumed = {"machine": here["machine"], "resumed_elsewhere": [there["machine"]]}
+    assert not table.same_machine(resumed, here) and table.same_machine(None, here)
+
+
+def test_a_run_records_its_machine_and_a_resume_elsewhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    table.record_machine(tmp_path)
+    first = json.loads((tmp_path / "machine.json").read_text())
+    assert first["machine"] == table.fingerprint() and first["machine"]["cores"] >= 1
+    table.record_machine(tmp_path)  # same machine: unchanged
+    assert json.loads((tmp_path / "machine.json").read_text()) == first
+    monkeypatch.setattr(table, "fingerprint", lambda: {"cpu": "other"})
+    table.record_machine(tmp_path)
+    assert json.loads((tmp_path / "machine.json").read_text())["resumed_elsewhere"] == [{"cpu": "other"}]

@@ -1,7 +1,7 @@
 """Multi-modal decoder: K residual branches, M2A_m, K trajectory MLPs and the score head."""
 from __future__ import annotations
 
-from typing import Optional
+from typing import Literal, Optional, Union, get_args
 
 import torch
 import torch.nn.functional as F
@@ -9,6 +9,23 @@ from torch import Tensor, nn
 
 from .interaction import InteractionBlock
 from .mlp import MLP, GroupedMLP
+
+
+#: what the score head's inputs pass back to the rest of the network (docs/choices.md, "scores"):
+#: ``none`` both (the paper's silence read literally), ``offsets`` only the mode features (the
+#: trajectory offsets are detached: LaneGCN detaches its destination coordinates and keeps the actor
+#: features attached), ``all`` neither (eq:cls then trains only the score MLP)
+DetachScores = Literal["none", "offsets", "all"]
+
+
+def detach_scores_mode(value: Union[DetachScores, bool]) -> DetachScores:
+    """The ``detach_scores`` setting; the booleans of older configs and checkpoints read as
+    ``True`` -> ``all``, ``False`` -> ``none``."""
+    if isinstance(value, bool):
+        return "all" if value else "none"
+    if value not in get_args(DetachScores):
+        raise ValueError(f"detach_scores must be one of {get_args(DetachScores)} (or a boolean), got {value!r}")
+    return value
 
 
 class ModeBranches(nn.Module):
@@ -69,15 +86,14 @@ class Decoder(nn.Module):
         zero_init: start M2A_m's residual branches at zero.
         checkpoint: recompute M2A_m's per-edge activations in the backward pass.
         chunk_edges: edges per checkpointed range.
-        detach_scores: the score head reads the trajectories and mode features without passing
-            gradients back to them (LaneGCN), so eq:cls trains only the score MLP.
+        detach_scores: which score-head inputs pass no gradient back (:data:`DetachScores`).
     """
 
     def __init__(self, hidden: int, num_modes: int, future_steps: int, m2a_layers: int,
                  zero_init: bool = False, checkpoint: bool = False,
-                 chunk_edges: int = 32768, detach_scores: bool = False) -> None:
+                 chunk_edges: int = 32768, detach_scores: Union[DetachScores, bool] = "none") -> None:
         super().__init__()
-        self.detach_scores = detach_scores
+        self.detach_scores = detach_scores_mode(detach_scores)
         self.branches = ModeBranches(hidden, num_modes)
         self.m2a_m = (InteractionBlock(m2a_layers, hidden, hidden, hidden, zero_init=zero_init,
                                        checkpoint=checkpoint, chunk_edges=chunk_edges)
@@ -105,8 +121,10 @@ class Decoder(nn.Module):
             modes, weights = self.m2a_m(lane, modes, l2m_index, l2m_attr, return_attention, copies)
         traj = self.traj(modes, pos)
         offsets = traj - pos[:, None, None]
-        if self.detach_scores:
-            offsets, modes = offsets.detach(), modes.detach()
+        if self.detach_scores != "none":
+            offsets = offsets.detach()
+        if self.detach_scores == "all":
+            modes = modes.detach()
         logits = self.score(offsets, modes)
         return traj, logits, weights
 

@@ -1,7 +1,7 @@
 """The ProIn network: encoders, progressive interaction (M2A_e, A2A, M2A_s, M2A_m), decoders."""
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Optional, Sequence
+from typing import Any, NamedTuple, Optional, Sequence, Union
 
 import torch
 from torch import Tensor, nn
@@ -10,7 +10,7 @@ from torch_geometric.data import HeteroData
 from proin_pyg.checks import lane_relation_mismatch
 
 from .encoders import AgentEncoder, MapEncoder
-from .heads import Decoder, mode_softmax
+from .heads import Decoder, DetachScores, detach_scores_mode, mode_softmax
 from .interaction import InteractionBlock, repeat_targets
 from .kernels import check_kernels, set_kernels
 from .laneconv import lane_relations, stack_relations
@@ -89,9 +89,10 @@ class ProIn(nn.Module):
         kernels: implementation of the layers, ``"auto"`` (fused on CPU, reference elsewhere),
             ``"reference"`` (the plain PyG layers) or ``"fused"``; same parameters and results
             (:mod:`proin_pyg.nn.kernels`, docs/performance.md).
-        detach_scores: the score head takes detached trajectories and mode features (LaneGCN), so
-            eq:cls's gradients reach only the score MLP; off by default (they also reach the
-            trajectory heads and the trunk).
+        detach_scores: which inputs of the score head pass eq:cls's gradients back: ``none`` (the
+            default: to the trajectory heads and the trunk), ``offsets`` (the trajectory offsets
+            detached, the mode features attached: LaneGCN's reading) or ``all`` (only the score MLP
+            is trained by eq:cls); the booleans of older configs read as ``all`` / ``none``.
     """
 
     def __init__(self, hist_steps: int = 20, future_steps: int = 30, num_modes: int = 6,
@@ -101,7 +102,8 @@ class ProIn(nn.Module):
                  use_a2a: bool = True, use_m2a_s: bool = True, use_m2a_m: bool = True,
                  num_heads: int = 1, return_attention: bool = False, type_dim: int = 16,
                  zero_init_residual: bool = False, checkpoint_stages: Sequence[str] = (),
-                 chunk_edges: int = 32768, kernels: str = "auto", detach_scores: bool = False) -> None:
+                 chunk_edges: int = 32768, kernels: str = "auto",
+                 detach_scores: Union[DetachScores, bool] = "none") -> None:
         super().__init__()
         check_kernels(kernels)
         #: the constructor arguments, stored in checkpoints so a network can be rebuilt from one
@@ -112,7 +114,7 @@ class ProIn(nn.Module):
             laneconv_layers=laneconv_layers, use_m2a_e=use_m2a_e, use_a2a=use_a2a, use_m2a_s=use_m2a_s,
             use_m2a_m=use_m2a_m, num_heads=num_heads, return_attention=return_attention, type_dim=type_dim,
             zero_init_residual=zero_init_residual, checkpoint_stages=list(checkpoint_stages),
-            chunk_edges=chunk_edges, kernels=kernels, detach_scores=detach_scores)
+            chunk_edges=chunk_edges, kernels=kernels, detach_scores=detach_scores_mode(detach_scores))
         unknown = set(checkpoint_stages) - set(STAGES)
         if unknown:
             raise ValueError(f"unknown checkpoint_stages {sorted(unknown)}; choose from {STAGES}")
