@@ -132,6 +132,23 @@ def remove_stale_temporaries(folder: str | os.PathLike[str]) -> int:
     return removed
 
 
+def remove_dead_temporaries_of(dest: str | os.PathLike[str]) -> int:
+    """Delete the temporaries of ``dest`` (beside it) that this program provably left: plain files
+    named as :func:`temporary_name` names them for ``dest``, with this host and a pid that is no
+    longer alive (a writer killed mid-write). Temporaries of other files, of other hosts or of
+    running processes, and anything else, are left alone; returns how many were removed."""
+    dest = Path(dest)
+    own = re.compile(re.escape(f"{TEMP_PREFIX}{dest.name[:100]}.{_HOST}.") + r"(?P<pid>\d+)\.[0-9a-f]{8}")
+    removed = 0
+    for path in (dest.parent.iterdir() if dest.parent.is_dir() else ()):
+        match = own.fullmatch(path.name)
+        if match and path.is_file() and not path.is_symlink() and not _pid_alive(int(match["pid"])):
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+                removed += 1
+    return removed
+
+
 # ---------------------------------------------------------------------------------------------
 # file names built from data
 

@@ -6,7 +6,11 @@
 
 An AV1 scenario is a CSV (its city map is read from ``--map-dir``); an AV2 scenario is a folder with
 its parquet and map JSON. A scenario that cannot be read or predicted is reported and the others
-go on; the exit code is 1 when any failed. The JSON holds the focal agent's K trajectories in the city frame with
+go on; the exit code is 1 when any failed. A folder of AV1 CSVs or of AV2 scenario folders, and a
+scenario of the other dataset than the checkpoint's, are such failures, each one line saying what
+to give instead. Outputs that would overwrite an input (the checkpoint, a scenario, a map), the JSON
+and PNG on one path, and a file name that is an existing folder (or, for several scenarios, a
+folder name that is a file) are refused before the checkpoint is loaded, naming the path. The JSON holds the focal agent's K trajectories in the city frame with
 their probabilities (:mod:`proin_pyg.io.json_writer`).
 """
 from __future__ import annotations
@@ -21,7 +25,8 @@ import torch
 from torch import Tensor
 from torch_geometric.data import Batch
 
-from proin_pyg.data import InteractionGraph, build_av1_scene, build_av2_scene
+from proin_pyg.data import (Argoverse1Dataset, Argoverse2Dataset, InteractionGraph, ScenarioDataset,
+                            build_av1_scene, build_av2_scene)
 from proin_pyg.data.errors import ScenarioError
 from proin_pyg.data.scene import ScenarioGraph
 from proin_pyg.files import output_file
@@ -29,19 +34,69 @@ from proin_pyg.io.json_writer import write_scenario_json
 from proin_pyg.module import ProInModule, constant_velocity_fallback, focal_forecasts
 
 
-def load_scenario(path: str | os.PathLike[str], map_dir: str | os.PathLike[str] | None,
-                  network_args: dict[str, Any]) -> ScenarioGraph:
-    """Build the scene graph of one raw scenario with the network's history, future and dilations."""
+#: the formats ``proin forecast`` reads: an AV1 CSV file, an AV2 scenario folder
+FORMATS: dict[str, type[ScenarioDataset]] = {"av1": Argoverse1Dataset, "av2": Argoverse2Dataset}
+_SCENE_ARGS = ("hist_steps", "future_steps", "lane_attr_dim", "num_agent_types")  #: what a format fixes
+
+
+def _format_args(cls: type[ScenarioDataset]) -> tuple[int, int, int, int]:
+    """The network arguments of :data:`_SCENE_ARGS` that the scenes of dataset ``cls`` fix."""
+    return cls.num_hist, cls.num_future, len(cls.lane_feature_names), cls.num_agent_types
+
+
+def network_format(network_args: dict[str, Any]) -> str | None:
+    """The format (``av1`` / ``av2``) whose scenes fit a network with these arguments (history and
+    future lengths, lane attribute and agent type counts); ``None`` if no format does."""
+    given = tuple(network_args.get(key, 0 if key == "num_agent_types" else None) for key in _SCENE_ARGS)
+    return next((name for name, cls in FORMATS.items() if _format_args(cls) == given), None)
+
+
+def scenario_format(path: str | os.PathLike[str]) -> str:
+    """``av1`` (a CSV file) or ``av2`` (a scenario folder), from the path alone; ``ValueError``
+    saying what to give instead for a folder of AV1 CSVs, a folder of AV2 scenario folders, an AV2
+    parquet file, or anything else."""
     path = Path(path)
+    if path.is_dir():
+        if next(path.glob("scenario_*.parquet"), None) is not None:
+            return "av2"
+        csvs = sum(1 for _ in path.glob("*.csv"))
+        if csvs:
+            raise ValueError(f"{path} is a folder of {csvs} AV1 CSV files, not one scenario: give the files "
+                             f"themselves (--scenario {os.path.join(path, '*.csv')}) with --map-dir")
+        inner = sum(1 for p in path.iterdir() if p.is_dir() and next(p.glob("scenario_*.parquet"), None))
+        if inner:
+            raise ValueError(f"{path} holds {inner} AV2 scenario folders, not one scenario: give the "
+                             f"folders themselves (--scenario {os.path.join(path, '*')})")
+        return "av2"  # the reader names what is missing
+    if path.suffix.lower() == ".csv":
+        return "av1"
+    if path.suffix.lower() == ".parquet":
+        raise ValueError(f"{path}: an AV2 scenario is given by its folder (--scenario {path.parent}), "
+                         "which also holds its map")
+    raise ValueError(f"{path}: expected an AV1 .csv file or an AV2 scenario folder")
+
+
+def load_scenario(path: str | os.PathLike[str], map_dir: str | os.PathLike[str] | None,
+                  network_args: dict[str, Any], ckpt: str | os.PathLike[str] = "the checkpoint"
+                  ) -> ScenarioGraph:
+    """Build the scene graph of one raw scenario with the network's history, future and dilations;
+    ``ValueError`` saying what to do when the path or the network (checkpoint ``ckpt``) does not
+    fit (:func:`scenario_format`, :func:`network_format`)."""
+    path = Path(path)
+    given, expected = scenario_format(path), network_format(network_args)
+    if expected is not None and given != expected:
+        what = {"av1": "an AV1 scenario (CSV file)", "av2": "an AV2 scenario (folder)"}
+        fixed = ", ".join(f"{key} {network_args.get(key, 0)}" for key in _SCENE_ARGS)
+        raise ValueError(f"{path}: {what[given]}, but the checkpoint {ckpt} is an {expected.upper()} model "
+                         f"({fixed}): give it {expected.upper()} scenarios, or use a checkpoint trained "
+                         f"on {given.upper()}")
     kwargs = dict(num_hist=network_args.get("hist_steps", 20), num_future=network_args.get("future_steps", 30),
                   dilations=network_args.get("dilations", [1, 2, 4]))
-    if path.is_dir():
+    if given == "av2":
         return build_av2_scene(path, **kwargs)
-    if path.suffix.lower() == ".csv":
-        if map_dir is None:
-            raise ValueError(f"{path}: an AV1 scenario needs --map-dir (the folder with the city maps)")
-        return build_av1_scene(path, map_dir, **kwargs)
-    raise ValueError(f"{path}: expected an AV1 .csv file or an AV2 scenario folder")
+    if map_dir is None:
+        raise ValueError(f"{path}: an AV1 scenario needs --map-dir (the folder with the city maps)")
+    return build_av1_scene(path, map_dir, **kwargs)
 
 
 def _duplicate_name(paths: list[str]) -> tuple[str, str, str] | None:
@@ -88,6 +143,9 @@ def main_forecast(argv: list[str] | None = None) -> int:
     if duplicate:
         parser.error(f"two scenarios have the name {duplicate[0]!r} (their outputs would overwrite "
                      f"each other): {duplicate[1]} and {duplicate[2]}")
+    problem = _output_problem(args)
+    if problem:
+        parser.error(problem)
     module = ProInModule.load(args.ckpt)
     net_args = getattr(module.model, "init_args", {})
     transform = InteractionGraph(delta=args.delta)
@@ -104,17 +162,56 @@ def main_forecast(argv: list[str] | None = None) -> int:
             print(f"{path}: failed: {problem}", file=sys.stderr)
     if failed:
         print(f"proin forecast: {len(failed)} of {len(args.scenario)} scenarios failed:", file=sys.stderr)
-        for path, problem in failed:
-            print(f"  {path}: {problem}", file=sys.stderr)
+        for path, problem in failed:  # a problem that names its path is not prefixed twice
+            print(f"  {problem}" if problem.startswith(path) else f"  {path}: {problem}", file=sys.stderr)
         return 1
     return 0
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` name one file (existing: the same inode; else the same resolved path)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return a.resolve() == b.resolve()
+
+
+def _output_problem(args: argparse.Namespace) -> str | None:
+    """Why ``--out`` / ``--plot`` would lose or garble a file, in one line naming the path; ``None``
+    if they are fine. One scenario: each is a file, not an existing folder, not one of the inputs
+    (checkpoint, scenario and its folder's files, maps), not both the same path. Several: each is a
+    folder, not an existing file."""
+    targets = [(option, Path(value), suffix) for option, value, suffix in
+               (("--out", args.out, ".json"), ("--plot", args.plot, ".png")) if value]
+    if len(args.scenario) > 1:
+        for option, target, _ in targets:
+            if target.exists() and not target.is_dir():
+                return (f"{option} {target} is an existing file; with {len(args.scenario)} scenarios "
+                        f"{option} is the folder for their files")
+        return None
+    if len(targets) == 2 and _same_file(targets[0][1], targets[1][1]):
+        return f"--out and --plot are both {targets[0][1]}: the PNG would replace the JSON; give two names"
+    scenario = Path(args.scenario[0])
+    inputs = [("the checkpoint", Path(args.ckpt)), ("the input scenario", scenario)]
+    for folder, what in ((scenario, "a file of the input scenario"), (args.map_dir, "a map file")):
+        if folder is not None and Path(folder).is_dir():
+            inputs += [(what, p) for p in Path(folder).iterdir() if p.is_file()]
+    for option, target, suffix in targets:
+        if target.is_dir():
+            name = scenario.name if scenario.is_dir() else scenario.stem
+            return (f"{option} {target} is an existing folder; with one scenario {option} names the file to "
+                    f"write, e.g. {target / (name + suffix)}")
+        for what, source in inputs:
+            if target.exists() and _same_file(target, source):
+                return f"{option} {target} is {what} ({source}): writing it would overwrite that input"
+    return None
 
 
 def _forecast_one(module: ProInModule, path: str, args: argparse.Namespace, net_args: dict[str, Any],
                   transform: InteractionGraph, several: bool, written: dict[str, str]) -> None:
     """Forecast one raw scenario and write its JSON / PNG (names checked to stay in their folder;
     a scenario id already written for another path is refused, naming both)."""
-    scene = load_scenario(path, args.map_dir, net_args)
+    scene = load_scenario(path, args.map_dir, net_args, args.ckpt)
     sid = scene.scenario_id
     if sid in written:
         raise ValueError(f"scenario id {sid!r} was already forecast from {written[sid]}; its outputs "

@@ -19,6 +19,17 @@ from proin_pyg.module import ProInModule
 from proin_pyg.viz import network_outputs, plot_scene_outputs, scene_outputs
 
 
+def _at_least_one(text: str) -> int:
+    """argparse type: an integer >= 1 (a count of scenes)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
+    return value
+
+
 def main_plot(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="proin plot", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -27,7 +38,7 @@ def main_plot(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", required=True, help="dataset root (official layout)")
     parser.add_argument("--map-dir", default=None, help="AV1 maps (default: ROOT/map_files)")
     parser.add_argument("--split", default="val")
-    parser.add_argument("--num", type=int, default=4, help="number of scenes")
+    parser.add_argument("--num", type=_at_least_one, default=4, help="number of scenes (>= 1)")
     parser.add_argument("--out", default="plots")
     parser.add_argument("--processed-root", default=None,
                         help="folder for processed files (default ROOT/processed; for a read-only ROOT)")

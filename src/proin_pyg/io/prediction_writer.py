@@ -12,10 +12,16 @@ A scenario whose network forecast was not finite carries the constant-velocity f
 names every such scenario and prints their count, so that a leaderboard file still covers every
 scenario and the replaced ones are known. A forecast still not finite after that (non-finite
 inputs) is left out of the file, also named and counted.
+
+When ``predict`` starts (before any batch) the writer refuses an ``output`` that is an existing
+folder and a ``json_dir`` that is an existing file, naming the path, and removes the temporaries
+of ``output`` that a killed earlier run of this host left beside it
+(:func:`proin_pyg.files.remove_dead_temporaries_of`).
 """
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Any, Literal
@@ -24,7 +30,7 @@ import numpy as np
 from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.callbacks import BasePredictionWriter
 
-from proin_pyg.files import output_file
+from proin_pyg.files import output_file, remove_dead_temporaries_of
 from proin_pyg.io.av1_h5 import write_av1_h5
 from proin_pyg.io.av2_parquet import write_av2_parquet
 from proin_pyg.io.json_writer import write_scenario_json
@@ -47,6 +53,27 @@ class SubmissionWriter(BasePredictionWriter):
         self.output = output
         self.json_dir = json_dir
 
+    def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        """At the start of ``predict``: check the output paths, remove a killed run's temporaries."""
+        super().setup(trainer, pl_module, stage)
+        if stage != "predict":
+            return
+        self._check_paths()
+        if trainer.is_global_zero:
+            removed = remove_dead_temporaries_of(self.output)
+            if removed:
+                log.info("%s: removed %d temporaries a killed earlier run left beside it", self.output, removed)
+
+    def _check_paths(self) -> None:
+        """``ValueError`` naming ``output`` if it is a folder, or ``json_dir`` if it is a file."""
+        out = Path(self.output)
+        if out.is_dir():
+            suffix = ".h5" if self.format == "av1" else ".parquet"
+            raise ValueError(f"{out}: the SubmissionWriter output is an existing folder; give the {suffix} "
+                             f"file to write, e.g. {out / ('submission' + suffix)}")
+        if self.json_dir is not None and os.path.lexists(self.json_dir) and not Path(self.json_dir).is_dir():
+            raise ValueError(f"{self.json_dir}: the SubmissionWriter json_dir exists and is not a folder")
+
     def write_on_epoch_end(self, trainer: Trainer, pl_module: LightningModule, predictions: Any,
                            batch_indices: Any) -> None:
         batches = [b for b in _flatten(predictions) if b]
@@ -66,6 +93,7 @@ class SubmissionWriter(BasePredictionWriter):
         self._write(_report_fallbacks(scenarios))
 
     def _write(self, scenarios: list[tuple[str, str, str, np.ndarray, np.ndarray]]) -> None:
+        self._check_paths()
         # file names from data are checked before anything is written
         json_paths = [output_file(self.json_dir, sid, ".json") for sid, *_ in scenarios] if self.json_dir else []
         out = Path(self.output)
