@@ -59,8 +59,8 @@ def csv(av1_root: Path, tmp_path: Path) -> Path:
 # ---- item 10: slips that would lose or garble output ----------------------------------------------
 
 
-def test_forecast_refuses_out_equal_to_an_input_before_loading(csv: Path, av1_root: Path, tmp_path: Path,
-                                                               capsys) -> None:
+def test_forecast_refuses_out_equal_to_an_input_before_loading(csv: Path, av1_root: Path, av2_root: Path,
+                                                               tmp_path: Path, capsys) -> None:
     ckpt = tmp_path / "model.ckpt"
     ckpt.write_bytes(b"not read: the refusal comes first")
     before = csv.read_bytes(), ckpt.read_bytes()
@@ -76,6 +76,17 @@ def test_forecast_refuses_out_equal_to_an_input_before_loading(csv: Path, av1_ro
     line = forecast_refused(["--ckpt", str(ckpt), "--scenario", str(csv), *maps, "--plot", str(csv)], capsys)
     assert str(csv) in line
     assert (csv.read_bytes(), ckpt.read_bytes()) == before
+    own_maps = tmp_path / "maps"  # a map file (a copy: the shared samples are never at risk)
+    own_maps.mkdir()
+    xml = shutil.copy(next((av1_root / "map_files").glob("*.xml")), own_maps)
+    line = forecast_refused(["--ckpt", str(ckpt), "--scenario", str(csv), "--map-dir", str(own_maps),
+                             "--out", str(xml)], capsys)
+    assert f"{xml} is a map file" in line
+    scene = tmp_path / "scene"  # an AV2 scenario folder: its map JSON
+    shutil.copytree(sorted((av2_root / "test").iterdir())[0], scene)
+    map_json = next(scene.glob("log_map_archive_*.json"))
+    line = forecast_refused(["--ckpt", str(ckpt), "--scenario", str(scene), "--out", str(map_json)], capsys)
+    assert f"{map_json} is a file of the input scenario" in line
 
 
 def test_forecast_refuses_out_and_plot_on_one_path(csv: Path, tmp_path: Path, capsys) -> None:
@@ -177,6 +188,9 @@ def test_forecast_on_a_folder_of_av2_scenarios_says_to_give_the_scenario_folders
     line = forecast_failure(["--ckpt", str(ckpt), "--scenario", str(folder)], capsys)
     assert str(folder) in line and f"{count} AV2 scenario folders" in line
     assert os.path.join(str(folder), "*") in line
+    parquet = next(next(folder.iterdir()).glob("scenario_*.parquet"))
+    line = forecast_failure(["--ckpt", str(ckpt), "--scenario", str(parquet)], capsys)
+    assert str(parquet) in line and f"by its folder (--scenario {parquet.parent})" in line
 
 
 def test_forecast_names_the_checkpoint_and_input_formats_when_they_differ(av1_root: Path, av2_root: Path,
