@@ -10,8 +10,9 @@ go on; the exit code is 1 when any failed. A folder of AV1 CSVs or of AV2 scenar
 scenario of the other dataset than the checkpoint's, are such failures, each one line saying what
 to give instead. Outputs that would overwrite an input (the checkpoint, a scenario, a map), the JSON
 and PNG on one path, and a file name that is an existing folder (or, for several scenarios, a
-folder name that is a file) are refused before the checkpoint is loaded, naming the path. The JSON holds the focal agent's K trajectories in the city frame with
-their probabilities (:mod:`proin_pyg.io.json_writer`).
+folder name that is a file) are refused before the checkpoint is loaded, naming the path. The JSON
+holds the focal agent's K trajectories in the city frame with their probabilities
+(:mod:`proin_pyg.io.json_writer`).
 """
 from __future__ import annotations
 

@@ -62,7 +62,8 @@ class SubmissionWriter(BasePredictionWriter):
         if trainer.is_global_zero:
             removed = remove_dead_temporaries_of(self.output)
             if removed:
-                log.info("%s: removed %d temporaries a killed earlier run left beside it", self.output, removed)
+                log.info("%s: removed %d temporaries a killed earlier run left beside it",
+                         self.output, removed)
 
     def _check_paths(self) -> None:
         """``ValueError`` naming ``output`` if it is a folder, or ``json_dir`` if it is a file."""
