@@ -461,3 +461,24 @@ def test_bf16_autocast_runs_the_reference(device: str):
     assert (out.traj.float() - ref.traj).abs().max() < 0.05 * ref.traj.abs().max()
     (out.traj.float().square().mean() + out.logits.float().square().mean()).backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_float16_sums_keep_a_target_without_edges_finite(monkeypatch: pytest.MonkeyPatch):
+    """Under float16 autocast on a GPU the fused softmax's sums stay float16, where a clamp at
+    1e-30 is 0: a target without edges became 0/0 = NaN. Here the CPU sums are cast to float16 as a
+    GPU's would be; the fused layer must then match the reference layer, finite for every target."""
+    torch.manual_seed(0)
+    conv = InteractionConv(8, 8, hidden=8)
+    x_src, x_dst, attr = torch.randn(3, 8), torch.randn(4, 8), torch.randn(3, 2)
+    edge_index = torch.tensor([[0, 1, 2], [0, 0, 2]])  # targets 1 and 3 have no edges
+    scatter_sum = EdgeSet.scatter_sum
+    monkeypatch.setattr(EdgeSet, "scatter_sum", lambda self, msg: scatter_sum(self, msg).to(msg.dtype))
+    outs = {}
+    for kernels in ("reference", "fused"):
+        conv.kernels = kernels
+        with torch.autocast("cpu", dtype=torch.float16):
+            out, alpha = conv(x_src, x_dst, edge_index, attr, return_attention=True)
+        assert torch.isfinite(out).all() and torch.isfinite(alpha).all(), kernels
+        outs[kernels] = out.float()
+    assert outs["fused"].dtype == torch.float32
+    torch.testing.assert_close(outs["fused"], outs["reference"], rtol=1e-2, atol=1e-2)

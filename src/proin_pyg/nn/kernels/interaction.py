@@ -177,10 +177,12 @@ def _softmax_sum(conv: "InteractionConv", src_part: Optional[Tensor], dst_part: 
     # own max keeps its largest term at exp(0) = 1, whatever the other targets (scenes) hold
     shift = edges.segment_max(logit).index_select(0, edges.dst)
     e = logit.sub_(shift).exp_()  # in place: the linear's backward does not need its output
-    den = edges.scatter_sum(e)  # [Nd, h]; 0 only for targets without edges
-    has_edges = (edges.ptr[1:] > edges.ptr[:-1]).unsqueeze(1).to(den.dtype)
+    den = edges.scatter_sum(e)  # [Nd, h]; >= 1 (the max term is exp(0)), 0 for targets without edges
+    has_edges = (edges.ptr[1:] > edges.ptr[:-1]).unsqueeze(1)  # bool [Nd, 1]
+    # masked, not clamped: a target without edges divides its zero sum by 1, in any dtype (a
+    # clamp at 1e-30 is 0 in float16, where a GPU keeps these sums: 0/0 = NaN)
+    den = den.masked_fill(~has_edges, 1.0)
     weighted = value.mul_(e) if not torch.is_grad_enabled() else e * value  # in place: inference
-    out = torch.addcmul(edges.scatter_sum(weighted) / den.clamp_min(1e-30), has_edges,
-                        fw.value_bias)
+    out = torch.addcmul(edges.scatter_sum(weighted) / den, has_edges.to(den.dtype), fw.value_bias)
     alpha = (e / den.index_select(0, edges.dst)).detach() if return_attention else None
     return out, alpha
