@@ -233,5 +233,6 @@ def test_branch_stats_and_table() -> None:
     assert rows[0].split() == ["rank", "branch", "FDE", "HR(%)"]
     assert rows[1].split() == ["1", "1", "1.00", "50.00"]  # sorted by FDE
     assert rows[2].split() == ["2", "0", "2.00", "50.00"]
-    assert rows[3].split()[:2] == ["3", "2"]  # never best: last
-    assert rows[-1] == "FDE/HR(%): 1.00/50 2.00/50 nan/0"
+    assert rows[3].split() == ["3", "2", "-", "0.00"]  # never best: last, its FDE a dash
+    assert rows[-1] == "FDE/HR(%): 1.00/50 2.00/50 -/0"
+    assert "nan" not in table.lower()

@@ -256,7 +256,8 @@ def format_branch_table(fde: Tensor, hit_rate: Tensor) -> str:
 
     Returns:
         Lines ``rank  branch  FDE  HR(%)`` (branch = 0-based mode index) and a last line
-        ``FDE/HR(%): 0.69/27.4 ...`` in the paper's layout.
+        ``FDE/HR(%): 0.69/27.4 ...`` in the paper's layout. A branch that is never best has no FDE:
+        its cell is ``-``.
     """
     fde_list = [float(v) for v in fde.reshape(-1)]  # torchmetrics squeezes K = 1 to a 0-d tensor
     hit_rate = hit_rate.reshape(-1)
@@ -265,7 +266,8 @@ def format_branch_table(fde: Tensor, hit_rate: Tensor) -> str:
     cells = []
     for rank, b in enumerate(order, start=1):
         hr = 100.0 * float(hit_rate[b])
-        lines.append(f"{rank:>4}  {b:>6}  {fde_list[b]:>6.2f}  {hr:>6.2f}")
-        cells.append(f"{fde_list[b]:.2f}/{hr:.3g}")
+        value = f"{fde_list[b]:.2f}" if math.isfinite(fde_list[b]) else "-"
+        lines.append(f"{rank:>4}  {b:>6}  {value:>6}  {hr:>6.2f}")
+        cells.append(f"{value}/{hr:.3g}")
     lines.append("FDE/HR(%): " + " ".join(cells))
     return "\n".join(lines)
