@@ -236,3 +236,55 @@ def test_branch_stats_and_table() -> None:
     assert rows[3].split() == ["3", "2", "-", "0.00"]  # never best: last, its FDE a dash
     assert rows[-1] == "FDE/HR(%): 1.00/50 2.00/50 -/0"
     assert "nan" not in table.lower()
+
+
+def test_non_finite_forecasts_are_misses_and_missing_distances() -> None:
+    """Issue 23 item 5: a forecast holding NaN or inf (in a kept trajectory or in a probability) is
+    a miss, and is left out of minADE / minFDE / brier-minFDE (never a perfect score)."""
+    nan_good = GOOD.clone()
+    nan_good[5, 0] = float("nan")  # an early row: the FDE alone would not see it
+    inf_bad = BAD.clone()
+    inf_bad[-1, 1] = float("inf")
+    traj = torch.stack([torch.stack(f) for f in ([GOOD, BAD], [nan_good, BAD], [GOOD, inf_bad],
+                                                 [GOOD, BAD])])  # [4, 2, 30, 2]
+    prob = torch.tensor([[0.8, 0.2], [0.5, 0.5], [0.9, 0.1], [float("nan"), 0.5]], dtype=torch.float64)
+    y = GT[None].expand(4, -1, -1)
+    # K = 2: only s0 is finite (ADE = FDE = 1, p_best .8, no miss at 2 m)
+    two = forecasting_metrics(traj, prob, y, k=2, miss_threshold=2.0)
+    assert two["non_finite"].tolist() == [False, True, True, True]
+    assert two["MR"].tolist() == [0.0, 1.0, 1.0, 1.0]
+    assert two["p_MR"][1:].tolist() == [1.0, 1.0, 1.0]
+    for key in ("minADE", "minFDE", "brier_minFDE"):
+        assert math.isclose(float(two[key][0]), {"brier_minFDE": 1.04}.get(key, 1.0))
+        assert torch.isnan(two[key][1:]).all(), key
+    # K = 1 keeps only the most probable: s2's inf forecast is not kept, s1's NaN one is
+    one = forecasting_metrics(traj, prob, y, k=1, miss_threshold=2.0)
+    assert one["non_finite"].tolist() == [False, True, False, True]
+    assert one["MR"].tolist() == [0.0, 1.0, 0.0, 1.0]
+
+    metrics = forecasting_metric_collection(ks=(2, 1), miss_threshold=2.0)
+    metrics.update(traj, prob, y)
+    values = {key: float(v) for key, v in metrics.compute().items()}
+    assert values["MR_2"] == pytest.approx(0.75) and values["MR_1"] == pytest.approx(0.5)
+    assert values["minFDE_2"] == pytest.approx(1.0) and values["minADE_2"] == pytest.approx(1.0)
+    assert values["brier_minFDE_2"] == pytest.approx(1.04)
+    assert values["minFDE_1"] == pytest.approx(1.0)  # s0 and s2, both 1 m
+
+    stats = BranchStats(num_modes=2)
+    stats.update(traj, prob, y)
+    branch_fde, hit_rate = stats.compute()
+    # probabilities play no part: s0 and s3 (finite trajectories) hit branch 0; s1 and s2 no branch
+    torch.testing.assert_close(hit_rate, torch.tensor([0.5, 0.0]))
+    torch.testing.assert_close(branch_fde, torch.tensor([1.0, float("nan")]), equal_nan=True)
+
+
+def test_all_non_finite_forecasts_score_nothing() -> None:
+    traj = torch.full((3, 6, 30, 2), float("nan"))
+    metrics = forecasting_metric_collection()
+    metrics.update(traj, torch.full((3, 6), 1 / 6), GT[None].expand(3, -1, -1).float())
+    values = metrics.compute()
+    assert float(values["MR_6"]) == 1.0 and float(values["MR_1"]) == 1.0
+    assert all(torch.isnan(values[f"{m}_{k}"]) for m in ("minADE", "minFDE", "brier_minFDE") for k in (6, 1))
+    stats = BranchStats(num_modes=6)
+    stats.update(traj, None, GT[None].expand(3, -1, -1).float())
+    assert float(stats.compute()[1].max()) == 0.0

@@ -38,16 +38,16 @@ def test_rows_by_hand(tmp_path: Path) -> None:
     rows = rep.rows()
     # K=6 keeps both: a: best 1 m with p .3 -> brier 1 + .49; b: best .5 m, p .4 -> .5 + .36
     # K=1 keeps the most probable: a: 5 m (miss), p 1; b: 9 m (miss), p 1
-    assert rows == [["b", "PIT", 0.5, 0.5, pytest.approx(0.86), 0.0, 9.0, 9.0, 9.0, 1.0],
-                    ["a", "MIA", 1.0, 1.0, pytest.approx(1.49), 0.0, 5.0, 5.0, 5.0, 1.0]]
+    assert rows == [["b", "PIT", 0.5, 0.5, pytest.approx(0.86), 0.0, 9.0, 9.0, 9.0, 1.0, 0.0],
+                    ["a", "MIA", 1.0, 1.0, pytest.approx(1.49), 0.0, 5.0, 5.0, 5.0, 1.0, 0.0]]
     path = report.write_csv(rows, tmp_path / "out.csv")
     with open(path) as handle:
         table = list(csv.reader(handle))
     assert table[0] == report.columns() == [
         "scenario_id", "city", "minADE_6", "minFDE_6", "brier_minFDE_6", "miss_6",
-        "minADE_1", "minFDE_1", "brier_minFDE_1", "miss_1"]
+        "minADE_1", "minFDE_1", "brier_minFDE_1", "miss_1", "non_finite"]
     assert table[1] == ["b", "PIT", "0.500000", "0.500000", "0.860000", "0", "9.000000",
-                        "9.000000", "9.000000", "1"]
+                        "9.000000", "9.000000", "1", "0"]
     assert report.extremes(rows, 3) == (["a"], ["b"])  # 2 rows: one each, never both
 
 

@@ -17,6 +17,11 @@ Per sample (``docs``: FORMATS.md §A3):
    p-minADE/p-minFDE add min(−ln p_best, −ln 0.05); p-MR = 1 on a miss, else 1 − p_best.
 
 The same convention is used for Argoverse 2 (the QCNet convention of FORMATS.md §B5).
+
+A **non-finite** forecast (NaN or inf in a kept trajectory or in any probability, e.g. of a network
+with NaN weights) is a miss (MR = p-MR = 1) and a *missing value* of every distance metric (NaN per
+sample; the means leave it out and the classes count it in ``num_non_finite``), and it is no
+branch's hit (:class:`BranchStats`). So a broken model never reports a perfect score.
 """
 from __future__ import annotations
 
@@ -27,6 +32,7 @@ from torch import Tensor
 from torchmetrics import Metric, MetricCollection
 
 __all__ = [
+    "MISS_KEYS",
     "BranchStats",
     "BrierMinFDE",
     "MinADE",
@@ -36,11 +42,14 @@ __all__ = [
     "forecasting_metric_collection",
     "forecasting_metrics",
     "format_branch_table",
+    "non_finite_forecasts",
     "select_best",
 ]
 
 LOW_PROB_THRESHOLD = 0.05
 """p-minADE / p-minFDE clamp p_best below at this value (AV1 ``LOW_PROB_THRESHOLD_FOR_METRICS``)."""
+MISS_KEYS = ("MR", "p_MR")
+"""Per-sample outputs that score a non-finite forecast (as a miss); the others leave it out."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -72,6 +81,23 @@ def select_best(fde: Tensor) -> Tensor:
     return fde.argmin(dim=-1)
 
 
+def non_finite_forecasts(traj: Tensor, prob: Tensor | None, kept: Tensor | None = None) -> Tensor:
+    """Which samples' forecasts hold a NaN or inf.
+
+    Args:
+        traj: [B, K, F, 2]; prob: [B, K] or None (every probability counts: they order the kept);
+        kept: long [B, n], the forecasts to look at (default all K).
+
+    Returns:
+        bool [B].
+    """
+    finite = torch.isfinite(traj).flatten(2).all(dim=-1)  # [B, K]
+    if kept is not None:
+        finite = finite.gather(1, kept)
+    bad = ~finite.all(dim=-1)
+    return bad if prob is None else bad | ~torch.isfinite(prob).all(dim=-1)
+
+
 def _kept_order(prob: Tensor | None, batch: int, n: int, device: torch.device) -> Tensor:
     """Indices [B, n] of the kept forecasts, most probable first (stable), or submission order."""
     if prob is None:
@@ -100,8 +126,10 @@ def forecasting_metrics(
 
     Returns:
         dict of [B] tensors: ``minADE``, ``minFDE``, ``MR`` (float 0/1), ``best`` (long, index into
-        the K submitted forecasts) and, when ``prob`` is given, ``p_best`` (renormalised),
-        ``brier_minFDE``, ``brier_minADE``, ``p_minADE``, ``p_minFDE``, ``p_MR``.
+        the K submitted forecasts), ``non_finite`` (bool: the kept forecasts or the probabilities
+        hold NaN / inf; then MR = p-MR = 1 and every other value is NaN) and, when ``prob`` is
+        given, ``p_best`` (renormalised), ``brier_minFDE``, ``brier_minADE``, ``p_minADE``,
+        ``p_minFDE``, ``p_MR``.
     """
     if horizon is not None:
         traj, y = traj[..., :horizon, :], y[..., :horizon, :]
@@ -113,12 +141,14 @@ def forecasting_metrics(
     j = select_best(kept_fde).unsqueeze(1)  # [B, 1] position among the kept
     best = kept.gather(1, j)  # [B, 1] index among the submitted
     min_fde = kept_fde.gather(1, j).squeeze(1)
-    miss = (min_fde > miss_threshold).to(min_fde.dtype)
+    bad = non_finite_forecasts(traj, prob, kept)
+    miss = ((min_fde > miss_threshold) | bad).to(min_fde.dtype)
     out = {
         "minADE": ade.gather(1, best).squeeze(1),
         "minFDE": min_fde,
         "MR": miss,
         "best": best.squeeze(1),
+        "non_finite": bad,
     }
     if prob is not None:
         kept_prob = prob.gather(1, kept)
@@ -133,6 +163,10 @@ def forecasting_metrics(
             p_minFDE=min_fde + neg_log_p,
             p_MR=torch.where(miss > 0, torch.ones_like(p_best), 1.0 - p_best),
         )
+    nan = torch.full_like(min_fde, float("nan"))
+    for key, value in out.items():
+        if value.is_floating_point() and key not in MISS_KEYS:
+            out[key] = torch.where(bad, nan, value)
     return out
 
 
@@ -142,7 +176,8 @@ def forecasting_metrics(
 class _MeanOfForecastingMetric(Metric):
     """Mean over samples of one per-sample output of :func:`forecasting_metrics`.
 
-    Subclasses set ``key``. The state names carry the key and k (``minFDE_6_sum``), so a
+    A non-finite forecast counts in the mean of a miss rate (as a miss) and is left out of the mean
+    of a distance; ``num_non_finite`` counts such samples. Subclasses set ``key``. The state names carry the key and k (``minFDE_6_sum``), so a
     ``MetricCollection`` never merges two different metrics into one compute group.
     """
 
@@ -158,6 +193,7 @@ class _MeanOfForecastingMetric(Metric):
         self._sum_name = f"{self.key}_{k}_sum"
         self.add_state(self._sum_name, torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("num_samples", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
+        self.add_state("num_non_finite", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
 
     def update(self, traj: Tensor, prob: Tensor | None, y: Tensor) -> None:
         """Accumulate a batch: traj [B, K, F, 2], prob [B, K] (None: submission order), y [B, F, 2]."""
@@ -165,12 +201,16 @@ class _MeanOfForecastingMetric(Metric):
         values = forecasting_metrics(traj.detach(), prob, y, self.k, self.miss_threshold)
         if self.key not in values:
             raise ValueError(f"{type(self).__name__} needs probabilities")
-        total = getattr(self, self._sum_name) + values[self.key].sum().to(torch.float64)
+        value, bad = values[self.key], values["non_finite"]
+        scored = torch.ones_like(bad) if self.key in MISS_KEYS else ~bad
+        total = getattr(self, self._sum_name) + torch.where(scored, value, 0.0).sum().to(torch.float64)
         setattr(self, self._sum_name, total)
-        self.num_samples += values[self.key].numel()
+        self.num_samples += scored.sum()
+        self.num_non_finite += bad.sum()
 
     def compute(self) -> Tensor:
-        """Mean over all accumulated samples, float32 (NaN before any update)."""
+        """Mean over the scored samples, float32 (NaN before any update, or for a distance when
+        every forecast was non-finite)."""
         return (getattr(self, self._sum_name) / self.num_samples).float()
 
 
@@ -215,7 +255,8 @@ class BranchStats(Metric):
 
     For each branch (mode index) k: Hit Rate = fraction of samples where k is the best-by-FDE
     forecast among all K (first index on ties), and FDE = the mean FDE of branch k over the
-    samples where it is the best. Probabilities play no part.
+    samples where it is the best. Probabilities play no part. A sample whose K trajectories hold
+    NaN or inf has no best branch: it counts in the samples, in no branch's hits.
 
     Args:
         num_modes: K.
@@ -236,9 +277,11 @@ class BranchStats(Metric):
         """Accumulate a batch: traj [B, K, F, 2], prob (unused), y [B, F, 2]."""
         _, fde = displacement_errors(traj.detach(), y)  # [B, K]
         best = select_best(fde)  # [B]
+        finite = ~non_finite_forecasts(traj.detach(), None)
         min_fde = fde.gather(1, best.unsqueeze(1)).squeeze(1).to(torch.float64)
-        self.branch_hits += torch.bincount(best, minlength=self.num_modes).to(torch.float64)
-        self.branch_fde_sum.index_add_(0, best, min_fde)
+        hit = finite.to(torch.float64)
+        self.branch_hits.index_add_(0, best, hit)
+        self.branch_fde_sum.index_add_(0, best, torch.where(finite, min_fde, 0.0))
         self.branch_samples += best.numel()
 
     def compute(self) -> tuple[Tensor, Tensor]:

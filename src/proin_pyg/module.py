@@ -32,7 +32,8 @@ from proin_pyg.ensemble import FEATURES, ensemble_heads
 from proin_pyg.files import atomic_write_text
 from proin_pyg.io.frames import to_world_batched
 from proin_pyg.losses import ProInLoss
-from proin_pyg.metrics import BranchStats, format_branch_table, forecasting_metric_collection
+from proin_pyg.metrics import (BranchStats, format_branch_table, forecasting_metric_collection,
+                               non_finite_forecasts)
 from proin_pyg.report import ScenarioReport
 from proin_pyg.schedule import PAPER_LR_SCHEDULE, PAPER_STAGE2_START, lr_at, validate_schedule
 
@@ -106,7 +107,8 @@ class ProInModule(LightningModule):
         self.test_branches = BranchStats(num_modes=int(getattr(model, "num_modes", 6)))
         self.test_report = ScenarioReport(miss_threshold, test_plots)
         self.skipped_batches = 0
-        self._test_counts = [0, 0, 0]  # focal agents with / without a complete future, bad batches
+        #: focal agents with / without a complete future, bad batches, non-finite forecasts
+        self._test_counts = [0, 0, 0, 0]
         #: training batches not yet checked for a skip: (bool [M + 1] device flags, what, scenarios)
         self._pending_skips: list[tuple[Tensor, list[str], list[str]]] = []
 
@@ -287,6 +289,7 @@ class ProInModule(LightningModule):
             scored = int(valid.sum())
             self._test_counts[0] += scored
             self._test_counts[1] += valid.numel() - scored
+            self._test_counts[3] += int(non_finite_forecasts(traj[valid], prob[valid]).sum())
         if not bool(valid.any()):
             return
         metrics.update(traj[valid], prob[valid], y[valid])
@@ -306,17 +309,28 @@ class ProInModule(LightningModule):
         self._evaluate(batch, self.test_metrics, "test")
 
     def on_test_epoch_start(self) -> None:
-        self._test_counts = [0, 0, 0]
+        self._test_counts = [0, 0, 0, 0]
 
     def on_test_epoch_end(self) -> None:
+        """Write ``test_metrics.json``, the per-scenario CSV and the plots (rank 0).
+
+        Raises:
+            RuntimeError: no scene could be evaluated, or every forecast was non-finite (NaN or
+                inf: broken weights, named by their checkpoint); nothing is written then.
+        """
         counts = torch.tensor(self._test_counts, dtype=torch.long, device=self.device)
-        scored, unscored, bad = (int(c) for c in self.trainer.strategy.reduce(counts, reduce_op="sum"))
+        scored, unscored, bad, broken = (int(c) for c in self.trainer.strategy.reduce(counts, reduce_op="sum"))
         counts_entry = {"focal_agents_evaluated": scored, "focal_agents_without_ground_truth": unscored,
-                        "batches_skipped": bad}
-        if scored == 0:
+                        "focal_agents_non_finite_forecast": broken, "batches_skipped": bad}
+        if scored == 0 or broken == scored:
             self.test_metrics.reset()
             self.test_branches.reset()
             self.test_report.reset()
+            if scored:
+                ckpt = self.trainer.ckpt_path
+                source = f"the checkpoint {ckpt}" if ckpt else "the model's weights (no checkpoint given)"
+                raise RuntimeError(f"test: every one of the {scored} forecasts of the split is non-finite "
+                                   f"(NaN or inf): {source} cannot forecast; no metrics written")
             if unscored == 0:
                 raise RuntimeError(f"test: no scene could be evaluated: all {bad} batches were skipped "
                                    "for non-finite values (see the warnings above)")
@@ -326,6 +340,10 @@ class ProInModule(LightningModule):
             if self.trainer.is_global_zero:
                 self._write_metrics({"ground_truth": False, "note": note, **counts_entry})
             return
+        if broken:
+            log.warning("test: %d of the %d forecasts are non-finite (NaN or inf): counted as misses and "
+                        "left out of minADE / minFDE / brier-minFDE (non_finite in %s)", broken, scored,
+                        report.CSV_NAME)
         values = self.test_metrics.compute()
         self.log_dict(values)
         fde, hit = self.test_branches.compute()

@@ -5,8 +5,10 @@
 mean of a column is the reported metric), and at the end of the test writes
 
 - ``test_per_scenario.csv``: ``scenario_id, city, minADE_6, minFDE_6, brier_minFDE_6, miss_6,
-  minADE_1, minFDE_1, brier_minFDE_1, miss_1`` (``miss_k`` = 1 when minFDE_k > the miss threshold;
-  its mean is MR_k), one row per scenario in test order;
+  minADE_1, minFDE_1, brier_minFDE_1, miss_1, non_finite`` (``miss_k`` = 1 when minFDE_k > the miss
+  threshold; its mean is MR_k), one row per scenario in test order. ``non_finite`` = 1 marks a
+  forecast holding NaN or inf: a miss, with empty distance cells (left out of the means, as in
+  ``test_metrics.json``), and never plotted;
 - ``test_plots/worst_<i>_<scenario>.png`` and ``best_<i>_<scenario>.png`` (+ ``..._attention.png``):
   the ``num_plots`` scenes with the largest and smallest minFDE_6, drawn by
   :func:`proin_pyg.viz.plot_scene_outputs` from a fresh forward pass over those scenes.
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -28,7 +31,7 @@ from torch_geometric.data import HeteroData
 
 from proin_pyg.checks import scenario_names
 from proin_pyg.files import atomic_path, output_file
-from proin_pyg.metrics import forecasting_metrics
+from proin_pyg.metrics import forecasting_metrics, non_finite_forecasts
 
 log = logging.getLogger(__name__)
 
@@ -40,8 +43,9 @@ RANK_BY = "minFDE_6"  #: the column that orders the worst and best scenes
 
 
 def columns() -> list[str]:
-    """The CSV header: ``scenario_id, city`` then ``<metric>_<k>`` (MR written as ``miss``)."""
-    return ["scenario_id", "city"] + [f"{'miss' if m == 'MR' else m}_{k}" for k in KS for m in METRICS]
+    """The CSV header: ``scenario_id, city``, ``<metric>_<k>`` (MR written as ``miss``), ``non_finite``."""
+    return (["scenario_id", "city"] + [f"{'miss' if m == 'MR' else m}_{k}" for k in KS for m in METRICS]
+            + ["non_finite"])
 
 
 def _cities(batch: HeteroData) -> list[str]:
@@ -65,7 +69,7 @@ class ScenarioReport:
         self.reset()
 
     def reset(self) -> None:
-        self._values: list[Tensor] = []  # [B, 8] per batch, on the device
+        self._values: list[Tensor] = []  # [B, 9] per batch (the value columns), on the device
         self._scenes: list[Tensor] = []  # [B] scene index in its batch, on the device
         self._names: list[tuple[list[str], list[str]]] = []  # (scenario ids, cities) per batch
 
@@ -80,6 +84,7 @@ class ScenarioReport:
         for k in KS:
             out = forecasting_metrics(traj.detach(), prob.detach(), y, k, self.miss_threshold)
             values += [out[m] for m in METRICS]
+        values.append(non_finite_forecasts(traj.detach(), prob.detach()).to(values[0].dtype))
         self._values.append(torch.stack(values, dim=1).to(torch.float64))
         self._scenes.append(scene)
         self._names.append((scenario_names(batch), _cities(batch)))
@@ -109,24 +114,31 @@ class ScenarioReport:
 
 
 def write_csv(rows: Sequence[Sequence[Any]], path: Path) -> Path:
-    """Write the rows (see :func:`columns`) atomically; floats with 6 decimals, flags as 0/1."""
+    """Write the rows (see :func:`columns`) atomically; floats with 6 decimals (a missing value,
+    NaN, as an empty cell), flags as 0/1."""
     header = columns()
-    flags = {i for i, name in enumerate(header) if name.startswith("miss_")}
+    flags = {i for i, name in enumerate(header) if name.startswith("miss_") or name == "non_finite"}
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(header)
             for row in rows:
-                writer.writerow([int(v) if i in flags else (f"{v:.6f}" if isinstance(v, float) else v)
+                writer.writerow([int(v) if i in flags else (_cell(v) if isinstance(v, float) else v)
                                  for i, v in enumerate(row)])
     return path
 
 
+def _cell(value: float) -> str:
+    return f"{value:.6f}" if math.isfinite(value) else ""
+
+
 def extremes(rows: Sequence[Sequence[Any]], num: int) -> tuple[list[str], list[str]]:
     """(worst, best) scenario ids by :data:`RANK_BY`: the ``num`` largest, worst first, and the
-    ``num`` smallest, best first; with fewer than 2·num rows each gets half, so none is in both."""
+    ``num`` smallest, best first; with fewer than 2·num rows each gets half, so none is in both.
+    Rows without a finite :data:`RANK_BY` (non-finite forecasts) are in neither."""
     col = columns().index(RANK_BY)
-    order = [row[0] for row in sorted(rows, key=lambda row: row[col])]
+    ranked = [row for row in rows if math.isfinite(row[col])]
+    order = [row[0] for row in sorted(ranked, key=lambda row: row[col])]
     num = max(0, min(num, len(order) // 2 if len(order) > 1 else len(order)))
     worst = order[::-1][:num]
     return worst, [sid for sid in order[:num] if sid not in worst]
