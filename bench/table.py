@@ -113,6 +113,8 @@ def run_yaml(run_dir: Path, seed: int, root: str, map_dir: str | None) -> str:
                        "init_args": {"save_dir": str(run_dir), "name": "logs"}},
             # no monitor: last.ckpt after every epoch (what a resumed run starts from), and the test
             # after fit sees the final weights, not a pick on the validation split
+            # atomic saves in the checkpoint folder: a kill during a save never costs last.ckpt
+            "plugins": [{"class_path": "proin_pyg.checkpoint_io.AtomicCheckpointIO"}],
             "callbacks": [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
                            "init_args": {"dirpath": str(run_dir / "checkpoints"), "filename": "last",
                                          "save_top_k": 1}}],

@@ -12,6 +12,10 @@ trainer:
       init_args: {save_dir: runs/av2, name: logs}
     - class_path: lightning.pytorch.loggers.TensorBoardLogger
       init_args: {save_dir: runs/av2, name: logs}
+  # checkpoints written through a temporary beside them, then renamed: a kill during a save
+  # never costs last.ckpt (proin_pyg.checkpoint_io)
+  plugins:
+    - class_path: proin_pyg.checkpoint_io.AtomicCheckpointIO
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
