@@ -20,8 +20,8 @@ import os
 from pathlib import Path
 from typing import Any, Optional
 
+import fsspec
 import torch
-from lightning.fabric.utilities.cloud_io import _is_local_file_protocol
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from proin_pyg.files import atomic_path, remove_stale_temporaries
@@ -40,7 +40,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         """Write ``checkpoint`` to ``path``: ``torch.save`` into ``.tmp-<name>.<host>.<pid>.<hex>``
         in ``path``'s folder, fsync, rename onto ``path``; first the temporaries of earlier,
         killed saves in that folder are removed (those of live processes are kept)."""
-        if not _is_local_file_protocol(path):
+        if fsspec.utils.get_protocol(str(path)) != "file":
             super().save_checkpoint(checkpoint, path, storage_options)
             return
         if storage_options is not None:
