@@ -10,6 +10,7 @@ from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
+import pytest
 import torch
 from torch import Tensor
 from torch_geometric.data import HeteroData
@@ -205,3 +206,18 @@ def assert_graph_equal(a, b) -> None:
                 assert torch.equal(va, vb), (sa._key, key)
             else:
                 assert type(va) is type(vb) and va == vb, (sa._key, key)
+
+
+def _cpu_runs_bf16_lstm() -> bool:
+    """Whether oneDNN can build a bfloat16 LSTM on this CPU (CPUs without AVX-512 cannot:
+    'could not create a primitive descriptor for the LSTM')."""
+    try:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            torch.nn.LSTM(4, 4, batch_first=True)(torch.randn(1, 2, 4))
+        return True
+    except RuntimeError:
+        return False
+
+
+needs_cpu_bf16_lstm = pytest.mark.skipif(not _cpu_runs_bf16_lstm(),
+                                         reason="this CPU's oneDNN has no bfloat16 LSTM (no AVX-512)")

@@ -10,7 +10,7 @@ import torch
 from torch_geometric.data import HeteroData
 from torch_geometric.loader import DataLoader
 
-from graphs import random_scene
+from graphs import needs_cpu_bf16_lstm, random_scene
 from proin_pyg.nn import InteractionBlock, InteractionConv, LaneConv, ProIn
 from proin_pyg.nn.interaction import repeat_targets
 from proin_pyg.nn.kernels import interaction_block, lane_conv
@@ -22,6 +22,7 @@ DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 AV1_NET = dict(hist_steps=20, future_steps=30, lane_attr_dim=4, dilations=[1, 2, 4])
 AV2_NET = dict(hist_steps=50, future_steps=60, lane_attr_dim=34, dilations=[1, 2, 4, 8],
                num_agent_types=10, m2a_layers=2)
+
 
 
 def _model(kernels: str, device: str, **kw) -> ProIn:
@@ -312,6 +313,7 @@ def test_torch_compile_of_the_reference_model_runs_inference():
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
 
 
+@needs_cpu_bf16_lstm
 def test_bf16_autocast_on_cpu_keeps_float32_sums_in_the_fused_kernels():
     """Under torch.autocast(bfloat16), as Lightning's precision="bf16-mixed" runs it: the CPU
     sparse sums run in float32 (CPU has no half CSR kernels), forecasts within bf16 rounding."""
@@ -442,7 +444,8 @@ def test_reference_training_step_does_not_synchronise_with_the_host(device: str,
     assert all(p.grad is not None for p in model.parameters())
 
 
-@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("device", [pytest.param(d, marks=needs_cpu_bf16_lstm) if d == "cpu" else d
+                                    for d in DEVICES])
 def test_bf16_autocast_runs_the_reference(device: str):
     """The reference under bf16 autocast keeps autocast's dtypes (no float32 forcing) and stays
     within bf16 rounding of float32."""

@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch_geometric.loader import DataLoader
 
+from graphs import needs_cpu_bf16_lstm
 from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.cli import main
 from proin_pyg.data.generated import GeneratedDataModule
@@ -204,6 +205,7 @@ def test_self_ensemble_is_trained_per_head_and_evaluated_clustered(generated_roo
     assert metrics["val_minFDE_6"] <= metrics["val_minFDE_1"] + 1e-6
 
 
+@needs_cpu_bf16_lstm
 def test_bf16_mixed_precision_fit_lowers_the_loss(generated_root: Path, tmp_path: Path) -> None:
     """Lightning's precision="bf16-mixed" (CPU autocast) trains the network end to end."""
     losses = stage1_losses(generated_root, 40, bf16=True)  # bf16 learns this batch a little slower than float32
