@@ -7,7 +7,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
+import shutil
+import subprocess
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -389,7 +393,8 @@ def test_generation_refuses_a_folder_holding_real_data(tmp_path: Path, tool: str
 def test_rerun_with_fewer_scenes_leaves_exactly_the_new_scenes(tmp_path: Path, fmt: str) -> None:
     root = tmp_path / "root"
     generate(fmt, root, 8, seed=1, city_grid=5)
-    (root / "processed" / "train-x").mkdir(parents=True)  # a dataset cache of these files
+    _dataset(fmt)(root, "train", log=False)  # a dataset cache of these files (root/processed)
+    assert list((root / "processed").glob("train-*/*.scene"))
     generate(fmt, root, 3, seed=2, city_grid=5)
     marker = json.loads((root / "GENERATED.json").read_text())
     assert marker["files"] == _files(root) and marker["complete"] and marker["num_scenes"] == 3
@@ -447,3 +452,139 @@ def test_a_marker_without_a_file_list_is_not_trusted(tmp_path: Path) -> None:
     (tmp_path / "GENERATED.json").write_text(json.dumps({"format": "av1", "num_scenes": 3, "seed": 0}))
     with pytest.raises(ValueError, match="without a file list"):
         generate("av1", tmp_path, 3, city_grid=5)
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 23 item 3: never through a link; item 4: never deletes what it did not write
+# ------------------------------------------------------------------------------------------------
+REAL_CSV = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n315969629.0,00000000-0000-0000-0000-000000000000,AV,1.0,2.0,MIA\n"
+
+
+def _real_tree(base: Path) -> dict[str, bytes]:
+    """A folder of "real" data outside the generation root: an AV1 split and a map folder."""
+    (base / "train" / "data").mkdir(parents=True)
+    (base / "train" / "data" / "1.csv").write_text(REAL_CSV)
+    (base / "maps").mkdir()
+    (base / "maps" / "pruned_argoverse_SYN_10000_vector_map.xml").write_text("<real/>")
+    (base / "one.csv").write_text(REAL_CSV)
+    return {p.relative_to(base).as_posix(): p.read_bytes() for p in base.rglob("*") if p.is_file()}
+
+
+def _tree_bytes(base: Path) -> dict[str, bytes]:
+    return {p.relative_to(base).as_posix(): p.read_bytes() for p in base.rglob("*") if p.is_file()}
+
+
+# link inside the root -> target inside the real folder
+LINKS = {"split folder": ("train", "train"), "map folder": ("map_files", "maps"),
+         "scene file": ("train/data/1.csv", "one.csv"), "processed cache": ("processed", "maps")}
+
+
+@pytest.mark.parametrize("tool", ["synth", "datamodule"])
+@pytest.mark.parametrize("kind", list(LINKS))
+def test_generation_refuses_a_root_holding_a_link(tmp_path: Path, kind: str, tool: str) -> None:
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    real = tmp_path / "real"
+    before = _real_tree(real)
+    root = tmp_path / "root"
+    link, target = LINKS[kind]
+    (root / link).parent.mkdir(parents=True, exist_ok=True)
+    (root / link).symlink_to(real / target)
+    with pytest.raises(OSError, match=re.escape(str(root / link))):
+        if tool == "synth":
+            main_synth(["--format", "av1", "--out", str(root), "--scenes", "3", "--city-grid", "5"])
+        else:
+            GeneratedDataModule(format="av1", root=str(root), num_scenes=3).ensure_generated()
+    assert _tree_bytes(real) == before  # the real files are byte-identical
+    assert not (root / "GENERATED.json").exists()
+
+
+def test_a_link_made_in_a_generated_root_is_refused_on_rerun(tmp_path: Path) -> None:
+    real = tmp_path / "real"
+    before = _real_tree(real)
+    root = tmp_path / "root"
+    generate("av1", root, 4, seed=1, splits={"train": 0.5, "val": 0.5}, city_grid=5)
+    marker = (root / "GENERATED.json").read_bytes()
+    shutil.rmtree(root / "val")
+    (root / "val").symlink_to(real / "train")  # a generated split replaced by a link to real data
+    with pytest.raises(OSError, match=re.escape(str(root / "val"))):
+        generate("av1", root, 4, seed=2, splits={"train": 0.5, "val": 0.5}, city_grid=5)
+    assert _tree_bytes(real) == before and (root / "GENERATED.json").read_bytes() == marker
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
+def _age(path: Path, seconds: float = 7200.0) -> None:
+    old = time.time() - seconds
+    os.utime(path, (old, old), follow_symlinks=False)
+
+
+def test_only_temporaries_this_program_wrote_are_removed(tmp_path: Path) -> None:
+    """A ``.tmp-*`` name is removed only when it is ``.tmp-<name>.<host>.<pid>.<hex8>`` of a dead
+    writer (another host's: unchanged for an hour) and a regular file, or a folder of a name part
+    the caller made as a folder."""
+    from proin_pyg.files import remove_stale_temporaries, temporary_name
+
+    dead = _dead_pid()
+    own = temporary_name(tmp_path / "x.csv").name.split(".")
+    host = own[-3]
+    gone = [f".tmp-x.csv.{host}.{dead}.deadbeef", ".tmp-x.csv.otherhost.1.deadbeef"]
+    kept_files = [".tmp-notes", ".tmp-x.csv", f".tmp-x.csv.{host}.{os.getpid()}.deadbeef",
+                  ".tmp-y.csv.otherhost.1.deadbeef"]  # fresh: its writer may still run
+    for name in gone + kept_files:
+        (tmp_path / name).write_text("data")
+    kept_dirs = [".tmp-mine", f".tmp-x.csv.{host}.{dead}.0badf00d"]  # folders: never files we write
+    for name in kept_dirs:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "keep.txt").write_text("mine")
+    staged = tmp_path / f".tmp-generating.{host}.{dead}.00c0ffee"
+    staged.mkdir()
+    (tmp_path / f".tmp-z.csv.{host}.{dead}.feedf00d").symlink_to(tmp_path / ".tmp-notes")  # not a file
+    for p in tmp_path.iterdir():
+        if p.name != ".tmp-y.csv.otherhost.1.deadbeef":
+            _age(p)
+    assert remove_stale_temporaries(tmp_path) == 2
+    assert remove_stale_temporaries(tmp_path, folders=("generating",)) == 1
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == sorted(kept_files + kept_dirs + [f".tmp-z.csv.{host}.{dead}.feedf00d"])
+    assert all((tmp_path / d / "keep.txt").read_text() == "mine" for d in kept_dirs)
+
+
+def test_generation_keeps_a_users_temporary_looking_files(tmp_path: Path) -> None:
+    generate("av1", tmp_path, 3, seed=1, city_grid=5)
+    (tmp_path / ".tmp-mine").mkdir()
+    (tmp_path / ".tmp-mine" / "thesis.tex").write_text("mine")
+    _age(tmp_path / ".tmp-mine")
+    with pytest.raises(FileExistsError, match=re.escape(str(tmp_path / ".tmp-mine"))):
+        generate("av1", tmp_path, 3, seed=2, city_grid=5)
+    assert (tmp_path / ".tmp-mine" / "thesis.tex").read_text() == "mine"
+
+
+def _dataset(fmt: str):
+    from proin_pyg.data.datasets import Argoverse1Dataset, Argoverse2Dataset
+
+    return Argoverse1Dataset if fmt == "av1" else Argoverse2Dataset
+
+
+@pytest.mark.parametrize("fmt", ["av1", "av2"])
+def test_rerun_with_other_arguments_keeps_the_users_files_in_processed(tmp_path: Path, fmt: str) -> None:
+    generate(fmt, tmp_path, 3, seed=1, splits={"train": 1.0}, city_grid=5)
+    ds = _dataset(fmt)(tmp_path, "train", log=False)
+    cache = Path(ds.processed_dir)
+    assert len(list(cache.glob("*.scene"))) == 3
+    mine = {cache / "notes.txt": b"mine", cache / "fake.scene": b"not a processed scene",
+            tmp_path / "processed" / "README": b"my cache notes",
+            tmp_path / "processed" / "mine" / "a.bin": b"\x00\x01"}
+    for path, data in mine.items():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    generate(fmt, tmp_path, 2, seed=2, splits={"train": 1.0}, city_grid=5)
+    assert all(path.read_bytes() == data for path, data in mine.items())
+    left = sorted(p.relative_to(tmp_path / "processed").as_posix()
+                  for p in (tmp_path / "processed").rglob("*") if p.is_file())
+    assert left == sorted(p.relative_to(tmp_path / "processed").as_posix() for p in mine)
+    assert len(_dataset(fmt)(tmp_path, "train", log=False)) == 2  # rebuilt from the new files

@@ -11,9 +11,10 @@ metrics, markers) goes through :func:`atomic_path` (or its byte/text shorthands)
   so a crash, a kill or a power loss never leaves a partial or empty file under the final name;
 - on any exception the temporary file is removed and the destination is left untouched.
 
-:func:`remove_stale_temporaries` deletes only temporaries whose writer is gone (same host, pid no
-longer alive; another host's after an hour without change), never a running process's in-flight
-file. :func:`plain_name` / :func:`output_file` keep a file name built from data (an AV2
+:func:`remove_stale_temporaries` deletes only temporaries whose name proves this program wrote them
+(``.tmp-<name>.<host>.<pid>.<hex8>``) and whose writer is gone (same host, pid no longer alive;
+another host's after an hour without change): regular files, and folders only of the name parts a
+caller makes as folders; never a running process's in-flight file, never a ``.tmp-*`` of the user. :func:`plain_name` / :func:`output_file` keep a file name built from data (an AV2
 ``scenario_id``, an AV1 stem) inside its folder.
 """
 from __future__ import annotations
@@ -24,15 +25,16 @@ import re
 import secrets
 import shutil
 import socket
+import stat
 import time
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Collection, Iterator
 
 TEMP_PREFIX = ".tmp-"
 #: a temporary of another host (shared file system) counts as stale after this long unchanged
 FOREIGN_STALE_S = 3600.0
 _HOST = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname())[:40] or "host"
-_TEMP_RE = re.compile(r"^\.tmp-.*\.(?P<host>[A-Za-z0-9-]+)\.(?P<pid>\d+)\.[0-9a-f]{8}$")
+_TEMP_RE = re.compile(r"^\.tmp-(?P<name>.*)\.(?P<host>[A-Za-z0-9-]+)\.(?P<pid>\d+)\.[0-9a-f]{8}$")
 
 
 def temporary_name(dest: Path) -> Path:
@@ -91,8 +93,9 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
 
 
 def is_temporary(name: str) -> bool:
-    """Whether a file name is one of :func:`atomic_path`'s temporaries."""
-    return name.startswith(TEMP_PREFIX)
+    """Whether a file name is one of :func:`temporary_name`'s: ``.tmp-<name>.<host>.<pid>.<hex8>``
+    (a name that merely starts with ``.tmp-`` may be the user's)."""
+    return _TEMP_RE.match(name) is not None
 
 
 def _pid_alive(pid: int) -> bool:
@@ -106,29 +109,40 @@ def _pid_alive(pid: int) -> bool:
 
 
 def temporary_is_stale(path: Path, now: float | None = None) -> bool:
-    """Whether the writer of temporary ``path`` is gone (see the module docstring)."""
+    """Whether ``path`` is a temporary of :func:`temporary_name` whose writer is gone (see the
+    module docstring); False for any other name."""
     match = _TEMP_RE.match(path.name)
-    if match and match["host"] == _HOST:
+    if match is None:
+        return False
+    if match["host"] == _HOST:
         return not _pid_alive(int(match["pid"]))
     try:
-        age = (time.time() if now is None else now) - path.stat().st_mtime
+        age = (time.time() if now is None else now) - path.lstat().st_mtime
     except FileNotFoundError:
         return False
-    return age > FOREIGN_STALE_S  # another host's, or a name without an owner
+    return age > FOREIGN_STALE_S  # another host's
 
 
-def remove_stale_temporaries(folder: str | os.PathLike[str]) -> int:
-    """Delete the temporaries (files or folders) of dead writers in ``folder``; returns how many
-    were removed."""
+def remove_stale_temporaries(folder: str | os.PathLike[str], folders: Collection[str] = ()) -> int:
+    """Delete the temporaries of dead writers in ``folder`` (:func:`temporary_is_stale`): regular
+    files, and folders whose name part (``.tmp-<name>...``) is in ``folders`` (the temporary
+    folders the caller makes, e.g. generation's ``generating``); never a link, never any other
+    folder. Returns how many were removed."""
     removed = 0
     for path in Path(folder).glob(TEMP_PREFIX + "*"):
-        if temporary_is_stale(path):
-            with contextlib.suppress(FileNotFoundError):
-                if path.is_dir() and not path.is_symlink():
-                    shutil.rmtree(path)
-                else:
-                    path.unlink()
-                removed += 1
+        if not temporary_is_stale(path):
+            continue
+        try:
+            mode = path.lstat().st_mode
+            if stat.S_ISREG(mode):
+                path.unlink()
+            elif stat.S_ISDIR(mode) and _TEMP_RE.match(path.name)["name"] in folders:
+                shutil.rmtree(path)
+            else:
+                continue
+        except FileNotFoundError:
+            continue
+        removed += 1
     return removed
 
 

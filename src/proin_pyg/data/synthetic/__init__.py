@@ -35,7 +35,7 @@ import numpy as np
 from proin_pyg.files import remove_stale_temporaries, temporary_name
 
 from . import av1_writer, av2_writer
-from .output import check_owned, replace_generated
+from .output import STAGING, check_owned, replace_generated
 from .roads import RoadNetwork, build_grid_network
 from .scene import SceneSpec, approach_lanes, simulate_scene
 
@@ -145,8 +145,8 @@ def generate(
     out = Path(out_dir)
     check_owned(out)  # before any work: refuse a folder with files of others
     out.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(out)
-    staged = temporary_name(out / "generating")
+    remove_stale_temporaries(out, folders=(STAGING,))
+    staged = temporary_name(out / STAGING)
     staged.mkdir()
     try:
         written = _generate_into(staged, format, num_scenes, seed, splits, workers, city_grid, progress)
