@@ -588,3 +588,50 @@ def test_rerun_with_other_arguments_keeps_the_users_files_in_processed(tmp_path:
                   for p in (tmp_path / "processed").rglob("*") if p.is_file())
     assert left == sorted(p.relative_to(tmp_path / "processed").as_posix() for p in mine)
     assert len(_dataset(fmt)(tmp_path, "train", log=False)) == 2  # rebuilt from the new files
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 23 item 11: bad arguments are one-line errors before any work
+# ------------------------------------------------------------------------------------------------
+BAD_SYNTH_ARGS = {
+    "no scenes": (["--scenes", "0"], "--scenes"),
+    "negative scenes": (["--scenes", "-5"], "--scenes"),
+    "negative split": (["--splits", "train=-1,val=1"], "--splits"),
+    "all splits zero": (["--splits", "train=0,val=0"], "--splits"),
+    "split not a number": (["--splits", "train=abc"], "--splits"),
+    "unknown split": (["--splits", "holdout=1"], "--splits"),
+    "no city": (["--city-grid", "0"], "--city-grid"),
+    "city without a junction to start from": (["--city-grid", "4"], "--city-grid"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_SYNTH_ARGS))
+def test_synth_refuses_bad_arguments_in_one_line_before_any_work(
+        tmp_path: Path, case: str, capsys: pytest.CaptureFixture[str]) -> None:
+    extra, option = BAD_SYNTH_ARGS[case]
+    out = tmp_path / "out"
+    argv = ["--format", "av1", "--out", str(out), "--scenes", "3", "--seed", "0", *extra]
+    with pytest.raises(SystemExit) as exit_:
+        main_synth(argv)
+    assert exit_.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("proin synth: error: ") and option in last, last
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    ({"num_scenes": 0}, "num_scenes"), ({"num_scenes": -5}, "num_scenes"),
+    ({"splits": {"train": -1.0, "val": 1.0}}, "splits"), ({"splits": {"train": 0.0}}, "splits"),
+    ({"splits": {"train": float("nan")}}, "splits"), ({"city_grid": 0}, "city_grid"),
+    ({"city_grid": 4}, "city_grid")])
+def test_generate_refuses_bad_arguments_before_any_work(tmp_path: Path, kwargs: dict, word: str) -> None:
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    args = {"num_scenes": 3, "city_grid": 5, **kwargs}
+    with pytest.raises(ValueError, match=word):
+        generate("av1", tmp_path / "out", args.pop("num_scenes"), seed=0, **args)
+    assert not (tmp_path / "out").exists()
+    if "num_scenes" in kwargs:
+        with pytest.raises(ValueError, match=word):
+            GeneratedDataModule(format="av1", root=str(tmp_path / "dm"), num_scenes=kwargs["num_scenes"])
+        assert not (tmp_path / "dm").exists()

@@ -35,6 +35,9 @@ class GeneratedDataModule(ScenarioDataModule):
     def __init__(self, format: Literal["av1", "av2"] = "av1", root: str | None = None,
                  num_scenes: int = 1000, seed: int = 0, generate_workers: int = 1,
                  **kwargs: Any) -> None:
+        from proin_pyg.data.synthetic import check_args
+
+        check_args(format, num_scenes, seed, city=False)  # one line before any work
         root = root or f"data/synthetic/{format}"
         # the format decides the dataset class (and with it the dilations default and the readers)
         kwargs["dataset_class"] = "Argoverse1Dataset" if format == "av1" else "Argoverse2Dataset"

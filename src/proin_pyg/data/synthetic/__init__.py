@@ -23,6 +23,8 @@ pedestrians, cyclists, noise, sensor range), ``av1_writer`` / ``av2_writer`` (of
 """
 from __future__ import annotations
 
+import math
+import numbers
 import shutil
 import uuid
 from collections.abc import Callable, Mapping
@@ -39,12 +41,16 @@ from .output import STAGING, check_owned, replace_generated
 from .roads import RoadNetwork, build_grid_network
 from .scene import SceneSpec, approach_lanes, simulate_scene
 
-__all__ = ["generate", "split_counts", "FORMATS"]
+__all__ = ["generate", "check_args", "split_counts", "FORMATS"]
 
 FORMATS = ("av1", "av2")
 DEFAULT_SPLITS: Mapping[str, float] = {"train": 0.8, "val": 0.1, "test": 0.1}
 _FORMAT_CODE = {"av1": 1, "av2": 2}
 _CITY_STREAM = 2**31
+#: the smallest city grid that builds (a scene also needs a junction well inside the city)
+MIN_CITY_GRID = 2
+#: focal agents start on lanes ending at a junction this far (m) inside the city's bounding box
+_APPROACH_MARGIN = 150.0
 
 
 def _folder(fmt: str, split: str) -> str:
@@ -68,7 +74,7 @@ def _network(fmt: str, seed: int, grid: int) -> tuple[RoadNetwork, np.ndarray]:
     rotation = 0.0 if fmt == "av1" else float(rng.uniform(-np.pi, np.pi))
     bikes = 0.0 if fmt == "av1" else 0.4  # AV2 maps have BIKE lanes, AV1 maps none
     net = build_grid_network(rng, grid, grid, origin=origin, rotation=rotation, bike_lane_prob=bikes)
-    return net, approach_lanes(net, 150.0)
+    return net, approach_lanes(net, _APPROACH_MARGIN)
 
 
 def split_counts(num_scenes: int, splits: Mapping[str, float]) -> dict[str, int]:
@@ -134,14 +140,11 @@ def generate(
         Paths of the written scenes (AV1 CSV files, AV2 scenario folders), in scene order.
 
     Raises:
+        ValueError: a bad argument (:func:`check_args`), before anything is written.
         FileExistsError: ``out_dir`` holds a file that generation did not write (it is named).
+        LinkedPathError: ``out_dir`` holds a symbolic link (it is named).
     """
-    if format not in FORMATS:
-        raise ValueError(f"format must be one of {FORMATS}, got {format!r}")
-    splits = dict(DEFAULT_SPLITS if splits is None else splits)
-    unknown = set(splits) - {"train", "val", "test"}
-    if unknown:
-        raise ValueError(f"unknown splits {sorted(unknown)}; use train, val, test")
+    splits = check_args(format, num_scenes, seed, splits, city_grid)
     out = Path(out_dir)
     check_owned(out)  # before any work: refuse a folder with files of others
     out.mkdir(parents=True, exist_ok=True)
@@ -156,6 +159,42 @@ def generate(
     finally:
         shutil.rmtree(staged, ignore_errors=True)
     return [out / Path(p).relative_to(staged) for p in written]
+
+
+def check_args(format: str, num_scenes: int, seed: int = 0, splits: Mapping[str, float] | None = None,
+               city_grid: int = 14, city: bool = True) -> dict[str, float]:
+    """The splits of a generation (``splits`` or the default) after checking every argument.
+
+    With ``city`` it also builds the city (cached) and checks that it has a junction where scenes
+    can start. Messages name the argument and its ``proin synth`` option, and say what to set.
+
+    Raises:
+        ValueError: in one line, for the first bad argument.
+    """
+    if format not in FORMATS:
+        raise ValueError(f"format (--format) must be one of {FORMATS}, got {format!r}")
+    if isinstance(num_scenes, bool) or not isinstance(num_scenes, numbers.Integral) or num_scenes < 1:
+        raise ValueError(f"num_scenes (--scenes) must be a whole number of scenes, at least 1; got {num_scenes!r}")
+    splits = dict(DEFAULT_SPLITS if splits is None else splits)
+    unknown = set(splits) - {"train", "val", "test"}
+    if unknown:
+        raise ValueError(f"splits (--splits): unknown split names {sorted(unknown)}; use train, val, test")
+    bad = {k: v for k, v in splits.items()
+           if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0}
+    if bad:
+        raise ValueError(f"splits (--splits): fractions must be finite numbers >= 0, got {bad}; "
+                         "e.g. train=0.8,val=0.1,test=0.1")
+    if sum(splits.values()) <= 0:
+        raise ValueError(f"splits (--splits): at least one fraction must be above 0, got {splits}; "
+                         "e.g. train=0.8,val=0.1,test=0.1")
+    if isinstance(city_grid, bool) or not isinstance(city_grid, numbers.Integral) or city_grid < MIN_CITY_GRID:
+        raise ValueError(f"city_grid (--city-grid) must be a whole number of junctions per side, at "
+                         f"least {MIN_CITY_GRID} (default 14); got {city_grid!r}")
+    if city and not len(_network(format, seed, city_grid)[1]):
+        raise ValueError(f"city_grid (--city-grid) {city_grid} with seed {seed} gives a city without a "
+                         f"junction {_APPROACH_MARGIN:.0f} m inside it, where scenes start: use a larger "
+                         "city grid (default 14)")
+    return splits
 
 
 def _generate_into(out: Path, format: str, num_scenes: int, seed: int, splits: Mapping[str, float],

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 
 from tqdm import tqdm
 
-from . import FORMATS, generate
+from . import FORMATS, check_args, generate
 
 
 def _parse_splits(text: str) -> dict[str, float]:
@@ -17,9 +17,11 @@ def _parse_splits(text: str) -> dict[str, float]:
     out = {}
     for part in text.split(","):
         name, _, value = part.partition("=")
-        if not value:
-            raise argparse.ArgumentTypeError(f"bad split {part!r}, expected name=fraction")
-        out[name.strip()] = float(value)
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"bad split {part!r}: expected name=fraction, e.g. train=0.8,val=0.1,test=0.1") from None
     return out
 
 
@@ -40,7 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main_synth(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``proin synth``; returns the exit code."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:  # before any work: one line saying what to set
+        check_args(args.format, args.scenes, args.seed, args.splits, args.city_grid)
+    except ValueError as err:
+        parser.error(str(err))
     with tqdm(total=args.scenes, desc=f"synth {args.format}", unit="scene") as bar:
         last = [0]
 
