@@ -635,3 +635,30 @@ def test_generate_refuses_bad_arguments_before_any_work(tmp_path: Path, kwargs: 
         with pytest.raises(ValueError, match=word):
             GeneratedDataModule(format="av1", root=str(tmp_path / "dm"), num_scenes=kwargs["num_scenes"])
         assert not (tmp_path / "dm").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 23 item 12: the generated data module tests on the split generation wrote
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("fmt, folder", [("av1", "test_obs"), ("av2", "test")])
+def test_generated_module_default_test_split_is_the_generated_one(tmp_path: Path, fmt: str, folder: str) -> None:
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    dm = GeneratedDataModule(format=fmt, root=str(tmp_path), num_scenes=10, num_modes=0)
+    assert dm.hparams.test_split == folder
+    dm.setup("test")
+    scenes = [p for p in (tmp_path / folder).rglob("*") if p.suffix in (".csv", ".parquet")]
+    assert len(dm.dataset("test")) == len(scenes) >= 1
+    assert not bool(dm.dataset("test")[0]["agent"].y_valid.any())  # observed steps only
+
+
+@pytest.mark.parametrize("fmt, key, name", [("av1", "test_split", "testing"), ("av2", "test_split", "test_obs"),
+                                            ("av1", "predict_split", "test_set")])
+def test_generated_module_names_the_splits_it_writes(tmp_path: Path, fmt: str, key: str, name: str) -> None:
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    written = "train, val, test_obs" if fmt == "av1" else "train, val, test"
+    with pytest.raises(ValueError, match=re.escape(f"{key}={name!r}") + ".*" + re.escape(written)) as err:
+        GeneratedDataModule(format=fmt, root=str(tmp_path / "r"), num_scenes=10, **{key: name})
+    assert "download" not in str(err.value) and "\n" not in str(err.value)
+    assert not (tmp_path / "r").exists()

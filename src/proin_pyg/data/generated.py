@@ -18,6 +18,26 @@ from .synthetic.output import MARKER, check_owned
 __all__ = ["GeneratedDataModule", "MARKER"]
 
 
+def generated_split(format: str, key: str, name: str | None) -> str | None:
+    """The folder of split ``name`` in a generated ``format`` root (``test`` is AV1's ``test_obs``).
+
+    Raises:
+        ValueError: ``name`` is no split generation writes; names the ones it writes.
+    """
+    from proin_pyg.data.synthetic import split_folder
+
+    if name is None:
+        return None
+    folders = {split: split_folder(format, split) for split in ("train", "val", "test")}
+    if name in folders.values():
+        return name
+    if name in folders:
+        return folders[name]
+    raise ValueError(f"{key}={name!r}: a generated {format} root holds the splits "
+                     f"{', '.join(folders.values())}; set {key} to one of them (the test split has "
+                     "observed steps only: val to evaluate on futures)")
+
+
 class GeneratedDataModule(ScenarioDataModule):
     """:class:`ScenarioDataModule` whose root is generated when absent.
 
@@ -27,21 +47,30 @@ class GeneratedDataModule(ScenarioDataModule):
         num_scenes: scenes in all, split 80/10/10 into train/val/test.
         seed: generator seed (same seed, same files).
         generate_workers: processes used to generate.
+        test_split: the generated split to test on: ``test`` (the default; AV1 writes it as
+            ``test_obs``) holds observed steps only, like the real test splits: set ``val`` to
+            test on futures.
         **kwargs: everything :class:`ScenarioDataModule` takes (batch size, radii, augmentation...)
-            except ``dataset_class``, which follows ``format``. Generated test splits, like the
-            real ones, have no futures: set ``test_split: val`` to test on futures.
+            except ``dataset_class``, which follows ``format``. Split names (``train_split``,
+            ``val_split``, ``predict_split``) are among the generated ones (``train``, ``val``,
+            ``test``, and for AV1 ``test_obs``); another is refused naming the ones written.
     """
 
     def __init__(self, format: Literal["av1", "av2"] = "av1", root: str | None = None,
                  num_scenes: int = 1000, seed: int = 0, generate_workers: int = 1,
-                 **kwargs: Any) -> None:
+                 test_split: str | None = "test", **kwargs: Any) -> None:
         from proin_pyg.data.synthetic import check_args
 
         check_args(format, num_scenes, seed, city=False)  # one line before any work
+        # local names, not only kwargs: save_hyperparameters reads this frame's values
+        test_split = generated_split(format, "test_split", test_split)
+        for key in ("train_split", "val_split", "predict_split"):
+            if key in kwargs:
+                kwargs[key] = generated_split(format, key, kwargs[key])
         root = root or f"data/synthetic/{format}"
         # the format decides the dataset class (and with it the dilations default and the readers)
         kwargs["dataset_class"] = "Argoverse1Dataset" if format == "av1" else "Argoverse2Dataset"
-        super().__init__(root=root, **kwargs)
+        super().__init__(root=root, test_split=test_split, **kwargs)
         self.format, self.num_scenes, self.seed = format, num_scenes, seed
         self.generate_workers = generate_workers
 

@@ -41,7 +41,7 @@ from .output import STAGING, check_owned, replace_generated
 from .roads import RoadNetwork, build_grid_network
 from .scene import SceneSpec, approach_lanes, simulate_scene
 
-__all__ = ["generate", "check_args", "split_counts", "FORMATS"]
+__all__ = ["generate", "check_args", "split_counts", "split_folder", "FORMATS"]
 
 FORMATS = ("av1", "av2")
 DEFAULT_SPLITS: Mapping[str, float] = {"train": 0.8, "val": 0.1, "test": 0.1}
@@ -53,9 +53,12 @@ MIN_CITY_GRID = 2
 _APPROACH_MARGIN = 150.0
 
 
-def _folder(fmt: str, split: str) -> str:
+def split_folder(fmt: str, split: str) -> str:
     """Folder name of a split (AV1 calls the test split ``test_obs``)."""
     return "test_obs" if (fmt == "av1" and split == "test") else split
+
+
+_folder = split_folder
 
 
 def _spec(fmt: str) -> SceneSpec:
