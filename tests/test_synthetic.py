@@ -5,6 +5,7 @@ Files are checked against FORMATS.md with plain pandas / pyarrow / xml.etree par
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -662,3 +663,52 @@ def test_generated_module_names_the_splits_it_writes(tmp_path: Path, fmt: str, k
         GeneratedDataModule(format=fmt, root=str(tmp_path / "r"), num_scenes=10, **{key: name})
     assert "download" not in str(err.value) and "\n" not in str(err.value)
     assert not (tmp_path / "r").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 23 item 11: a full disk during generation names the folder and the bytes needed
+# ------------------------------------------------------------------------------------------------
+class _SmallDisk:
+    """``open`` of :mod:`proin_pyg.files` on a disk with ``free`` bytes: a write beyond fails
+    with ENOSPC, as the kernel's would."""
+
+    def __init__(self, free: int) -> None:
+        self.free = free
+
+    def __call__(self, path, mode="r", *args, **kwargs):
+        f = open(path, mode, *args, **kwargs)
+        if "w" in mode:
+            disk, real_write = self, f.write
+
+            def write(data):
+                if len(data) > disk.free:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                disk.free -= len(data)
+                return real_write(data)
+
+            f.write = write
+        return f
+
+
+@pytest.mark.parametrize("fmt", ["av1", "av2"])
+@pytest.mark.parametrize("rerun", [False, True])
+def test_disk_full_during_generation_names_the_folder_and_the_bytes_needed(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fmt: str, rerun: bool) -> None:
+    from proin_pyg import files
+
+    generate(fmt, tmp_path / "ref", 6, seed=4, city_grid=5)
+    total = sum(len(b) for b in _tree_bytes(tmp_path / "ref").values())
+    root = tmp_path / "root"
+    if rerun:
+        generate(fmt, root, 2, seed=1, city_grid=5)
+    before = _tree_bytes(root) if rerun else {}
+    monkeypatch.setattr(files, "open", _SmallDisk(total // 2), raising=False)
+    with pytest.raises(OSError) as err:
+        generate(fmt, root, 6, seed=4, city_grid=5)
+    message = str(err.value)
+    assert err.value.errno == errno.ENOSPC and str(root) in message and "\n" not in message
+    assert ".tmp-" not in message  # the file by its final name, not an internal temporary
+    need = int(re.search(r"need about ([\d,]+) bytes", message)[1].replace(",", ""))
+    assert 0.6 * total <= need <= 1.6 * total, (need, total, message)
+    assert _tree_bytes(root) == before  # nothing half written: the old tree (or nothing) as it was
+    assert not [p for p in root.iterdir() if p.name.startswith(".tmp-")]

@@ -23,6 +23,7 @@ pedestrians, cyclists, noise, sensor range), ``av1_writer`` / ``av2_writer`` (of
 """
 from __future__ import annotations
 
+import errno
 import math
 import numbers
 import shutil
@@ -37,7 +38,7 @@ import numpy as np
 from proin_pyg.files import remove_stale_temporaries, temporary_name
 
 from . import av1_writer, av2_writer
-from .output import STAGING, check_owned, replace_generated
+from .output import STAGING, check_owned, disk_full_error, replace_generated, tree_bytes
 from .roads import RoadNetwork, build_grid_network
 from .scene import SceneSpec, approach_lanes, simulate_scene
 
@@ -146,6 +147,8 @@ def generate(
         ValueError: a bad argument (:func:`check_args`), before anything is written.
         FileExistsError: ``out_dir`` holds a file that generation did not write (it is named).
         LinkedPathError: ``out_dir`` holds a symbolic link (it is named).
+        NoSpaceError: the disk filled up (an ``OSError`` with ``ENOSPC`` naming ``out_dir`` and
+            the bytes needed); the partial output is removed, ``out_dir`` left as it was.
     """
     splits = check_args(format, num_scenes, seed, splits, city_grid)
     out = Path(out_dir)
@@ -154,11 +157,24 @@ def generate(
     remove_stale_temporaries(out, folders=(STAGING,))
     staged = temporary_name(out / STAGING)
     staged.mkdir()
+    done = [0]
+
+    def tick(n: int) -> None:
+        done[0] = n
+        if progress:
+            progress(n)
+
     try:
-        written = _generate_into(staged, format, num_scenes, seed, splits, workers, city_grid, progress)
+        written = _generate_into(staged, format, num_scenes, seed, splits, workers, city_grid, tick)
         args = {"format": format, "num_scenes": num_scenes, "seed": seed, "splits": splits,
                 "city_grid": city_grid}
         replace_generated(out, staged, args)
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        sizes = tree_bytes(staged), tree_bytes(staged / "map_files")
+        shutil.rmtree(staged, ignore_errors=True)
+        raise disk_full_error(out, staged, err, done[0], num_scenes, *sizes) from err
     finally:
         shutil.rmtree(staged, ignore_errors=True)
     return [out / Path(p).relative_to(staged) for p in written]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from proin_pyg.files import atomic_write_bytes, atomic_write_text
+from .output import write_file
 from .roads import RoadNetwork
 from .scene import Scene
 
@@ -64,7 +64,7 @@ def write_map(net: RoadNetwork, map_dir: Path) -> None:
     """Write the vector map, the halluc bbox table and the table-index-to-lane-id JSON."""
     ids = lane_ids(net)
     prefix = f"{CITY}_{CITY_ID}"
-    atomic_write_text(map_dir / f"pruned_argoverse_{prefix}_vector_map.xml", map_xml(net))
+    write_file(map_dir / f"pruned_argoverse_{prefix}_vector_map.xml", map_xml(net))
     rounded = np.round(net.points, 6)
     lo = np.full((len(net.lanes), 2), np.inf)
     hi = np.full((len(net.lanes), 2), -np.inf)
@@ -73,9 +73,9 @@ def write_map(net: RoadNetwork, map_dir: Path) -> None:
     table = np.concatenate([lo - HALLUC_MARGIN, hi + HALLUC_MARGIN], axis=1).astype(np.float64)
     buf = io.BytesIO()
     np.save(buf, table)
-    atomic_write_bytes(map_dir / f"{prefix}_halluc_bbox_table.npy", buf.getvalue())
+    write_file(map_dir / f"{prefix}_halluc_bbox_table.npy", buf.getvalue())
     index = {str(i): int(lane_id) for i, lane_id in enumerate(ids)}
-    atomic_write_text(map_dir / f"{prefix}_tableidx_to_laneid_map.json", json.dumps(index))
+    write_file(map_dir / f"{prefix}_tableidx_to_laneid_map.json", json.dumps(index))
 
 
 def _track_ids(scene: Scene, rng: np.random.Generator) -> list[str]:
@@ -106,4 +106,4 @@ def scene_csv(scene: Scene, rng: np.random.Generator, num_steps: int) -> str:
 
 def write_scene(scene: Scene, path: Path, rng: np.random.Generator, num_steps: int) -> None:
     """Write one AV1 CSV atomically."""
-    atomic_write_text(path, scene_csv(scene, rng, num_steps))
+    write_file(path, scene_csv(scene, rng, num_steps))

@@ -10,8 +10,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from proin_pyg.files import atomic_write_bytes, atomic_write_text
 from .geometry import left_normal, resample
+from .output import write_file
 from .roads import RoadNetwork, road_radius
 from .scene import Scene
 
@@ -230,8 +230,8 @@ def write_scenario(scene: Scene, net: RoadNetwork, folder: Path, scenario_id: st
     table = scenario_table(scene, scenario_id, num_hist, num_steps, rng)
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="snappy", write_statistics=False)
-    atomic_write_bytes(folder / f"scenario_{scenario_id}.parquet", buf.getvalue())
-    atomic_write_text(folder / f"log_map_archive_{scenario_id}.json",
+    write_file(folder / f"scenario_{scenario_id}.parquet", buf.getvalue())
+    write_file(folder / f"log_map_archive_{scenario_id}.json",
                       map_json(net, map_discs(scene, num_hist), lane_ids, rng))
 
 

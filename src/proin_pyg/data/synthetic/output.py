@@ -19,6 +19,7 @@ tree (written beside it, in a temporary folder of the root) into the root:
 """
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -28,7 +29,7 @@ import stat
 from pathlib import Path
 from typing import Any
 
-from proin_pyg.files import atomic_write_text, is_temporary, remove_stale_temporaries
+from proin_pyg.files import atomic_write_bytes, atomic_write_text, is_temporary, remove_stale_temporaries
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,58 @@ def read_marker(root: Path) -> dict[str, Any] | None:
 
 class LinkedPathError(OSError):
     """A generation root holding a symbolic link: generation never writes through one."""
+
+
+class NoSpaceError(OSError):
+    """ENOSPC while writing a generated file: ``filename`` is the file, ``nbytes`` its size."""
+
+    nbytes: int = 0
+
+
+def write_file(path: Path, data: bytes | str) -> None:
+    """Write one generated file atomically; a full disk raises :class:`NoSpaceError` naming it."""
+    payload = data.encode("utf-8") if isinstance(data, str) else data
+    try:
+        atomic_write_bytes(path, payload)
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        full = NoSpaceError(errno.ENOSPC, f"no space left on the device for {len(payload):,} bytes",
+                            str(path))
+        full.nbytes = len(payload)
+        raise full from err
+
+
+def disk_full_error(root: Path, staged: Path, err: OSError, done: int, num_scenes: int,
+                    written: int, map_bytes: int) -> NoSpaceError:
+    """The one-line error of a generation that filled the disk after ``done`` of ``num_scenes``
+    scenes (``written`` bytes in all under ``staged``, ``map_bytes`` of them the shared map): names
+    ``root``, the file (by its final name, not the temporary folder's) and the bytes the whole generation needs (estimated from the scenes written, else from
+    the file that failed), and the bytes free there now (the partial output already removed)."""
+    failed = getattr(err, "nbytes", 0)
+    per_scene = (written - map_bytes) / done if done else failed
+    need = int(map_bytes + per_scene * num_scenes) if done else written + failed * num_scenes
+    free = shutil.disk_usage(root if root.exists() else root.parent).free
+    name = err.filename and os.fspath(err.filename)
+    if name and Path(name).is_relative_to(staged):
+        name = str(root / Path(name).relative_to(staged))
+    where = f" (writing {name})" if name else ""
+    full = NoSpaceError(errno.ENOSPC, (
+        f"{root}: no space left on the device{where} after {done} of {num_scenes} scenes: they need "
+        f"about {need:,} bytes, {free:,} are free there; free space or generate into another folder "
+        "(nothing was written)"))
+    full.nbytes = need
+    return full
+
+
+def tree_bytes(folder: Path) -> int:
+    """Bytes in the regular files under ``folder`` (links not followed; 0 when it is missing)."""
+    total = 0
+    for base, _, names in os.walk(folder):
+        for name in names:
+            st = os.lstat(os.path.join(base, name))
+            total += st.st_size if stat.S_ISREG(st.st_mode) else 0
+    return total
 
 
 def _scan(root: Path) -> tuple[list[str], Path | None]:
