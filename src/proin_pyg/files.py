@@ -14,8 +14,9 @@ metrics, markers) goes through :func:`atomic_path` (or its byte/text shorthands)
 :func:`remove_stale_temporaries` deletes only temporaries whose name proves this program wrote them
 (``.tmp-<name>.<host>.<pid>.<hex8>``) and whose writer is gone (same host, pid no longer alive;
 another host's after an hour without change): regular files, and folders only of the name parts a
-caller makes as folders; never a running process's in-flight file, never a ``.tmp-*`` of the user. :func:`plain_name` / :func:`output_file` keep a file name built from data (an AV2
-``scenario_id``, an AV1 stem) inside its folder.
+caller makes as folders; never a running process's in-flight file, never a ``.tmp-*`` of the user.
+:func:`plain_name` / :func:`output_file` keep a file name built from data (an AV2 ``scenario_id``,
+an AV1 stem) inside its folder.
 """
 from __future__ import annotations
 
