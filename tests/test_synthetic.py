@@ -5,9 +5,14 @@ Files are checked against FORMATS.md with plain pandas / pyarrow / xml.etree par
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import os
 import re
+import shutil
+import subprocess
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -389,7 +394,8 @@ def test_generation_refuses_a_folder_holding_real_data(tmp_path: Path, tool: str
 def test_rerun_with_fewer_scenes_leaves_exactly_the_new_scenes(tmp_path: Path, fmt: str) -> None:
     root = tmp_path / "root"
     generate(fmt, root, 8, seed=1, city_grid=5)
-    (root / "processed" / "train-x").mkdir(parents=True)  # a dataset cache of these files
+    _dataset(fmt)(root, "train", log=False)  # a dataset cache of these files (root/processed)
+    assert list((root / "processed").glob("train-*/*.scene"))
     generate(fmt, root, 3, seed=2, city_grid=5)
     marker = json.loads((root / "GENERATED.json").read_text())
     assert marker["files"] == _files(root) and marker["complete"] and marker["num_scenes"] == 3
@@ -447,3 +453,262 @@ def test_a_marker_without_a_file_list_is_not_trusted(tmp_path: Path) -> None:
     (tmp_path / "GENERATED.json").write_text(json.dumps({"format": "av1", "num_scenes": 3, "seed": 0}))
     with pytest.raises(ValueError, match="without a file list"):
         generate("av1", tmp_path, 3, city_grid=5)
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 23 item 3: never through a link; item 4: never deletes what it did not write
+# ------------------------------------------------------------------------------------------------
+REAL_CSV = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n315969629.0,00000000-0000-0000-0000-000000000000,AV,1.0,2.0,MIA\n"
+
+
+def _real_tree(base: Path) -> dict[str, bytes]:
+    """A folder of "real" data outside the generation root: an AV1 split and a map folder."""
+    (base / "train" / "data").mkdir(parents=True)
+    (base / "train" / "data" / "1.csv").write_text(REAL_CSV)
+    (base / "maps").mkdir()
+    (base / "maps" / "pruned_argoverse_SYN_10000_vector_map.xml").write_text("<real/>")
+    (base / "one.csv").write_text(REAL_CSV)
+    return {p.relative_to(base).as_posix(): p.read_bytes() for p in base.rglob("*") if p.is_file()}
+
+
+def _tree_bytes(base: Path) -> dict[str, bytes]:
+    return {p.relative_to(base).as_posix(): p.read_bytes() for p in base.rglob("*") if p.is_file()}
+
+
+# link inside the root -> target inside the real folder
+LINKS = {"split folder": ("train", "train"), "map folder": ("map_files", "maps"),
+         "scene file": ("train/data/1.csv", "one.csv"), "processed cache": ("processed", "maps")}
+
+
+@pytest.mark.parametrize("tool", ["synth", "datamodule"])
+@pytest.mark.parametrize("kind", list(LINKS))
+def test_generation_refuses_a_root_holding_a_link(tmp_path: Path, kind: str, tool: str) -> None:
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    real = tmp_path / "real"
+    before = _real_tree(real)
+    root = tmp_path / "root"
+    link, target = LINKS[kind]
+    (root / link).parent.mkdir(parents=True, exist_ok=True)
+    (root / link).symlink_to(real / target)
+    with pytest.raises(OSError, match=re.escape(str(root / link))):
+        if tool == "synth":
+            main_synth(["--format", "av1", "--out", str(root), "--scenes", "3", "--city-grid", "5"])
+        else:
+            GeneratedDataModule(format="av1", root=str(root), num_scenes=3).ensure_generated()
+    assert _tree_bytes(real) == before  # the real files are byte-identical
+    assert not (root / "GENERATED.json").exists()
+
+
+def test_a_link_made_in_a_generated_root_is_refused_on_rerun(tmp_path: Path) -> None:
+    real = tmp_path / "real"
+    before = _real_tree(real)
+    root = tmp_path / "root"
+    generate("av1", root, 4, seed=1, splits={"train": 0.5, "val": 0.5}, city_grid=5)
+    marker = (root / "GENERATED.json").read_bytes()
+    shutil.rmtree(root / "val")
+    (root / "val").symlink_to(real / "train")  # a generated split replaced by a link to real data
+    with pytest.raises(OSError, match=re.escape(str(root / "val"))):
+        generate("av1", root, 4, seed=2, splits={"train": 0.5, "val": 0.5}, city_grid=5)
+    assert _tree_bytes(real) == before and (root / "GENERATED.json").read_bytes() == marker
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
+def _age(path: Path, seconds: float = 7200.0) -> None:
+    old = time.time() - seconds
+    os.utime(path, (old, old), follow_symlinks=False)
+
+
+def test_only_temporaries_this_program_wrote_are_removed(tmp_path: Path) -> None:
+    """A ``.tmp-*`` name is removed only when it is ``.tmp-<name>.<host>.<pid>.<hex8>`` of a dead
+    writer (another host's: unchanged for an hour) and a regular file, or a folder of a name part
+    the caller made as a folder."""
+    from proin_pyg.files import remove_stale_temporaries, temporary_name
+
+    dead = _dead_pid()
+    own = temporary_name(tmp_path / "x.csv").name.split(".")
+    host = own[-3]
+    gone = [f".tmp-x.csv.{host}.{dead}.deadbeef", ".tmp-x.csv.otherhost.1.deadbeef"]
+    kept_files = [".tmp-notes", ".tmp-x.csv", f".tmp-x.csv.{host}.{os.getpid()}.deadbeef",
+                  ".tmp-y.csv.otherhost.1.deadbeef"]  # fresh: its writer may still run
+    for name in gone + kept_files:
+        (tmp_path / name).write_text("data")
+    kept_dirs = [".tmp-mine", f".tmp-x.csv.{host}.{dead}.0badf00d"]  # folders: never files we write
+    for name in kept_dirs:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "keep.txt").write_text("mine")
+    staged = tmp_path / f".tmp-generating.{host}.{dead}.00c0ffee"
+    staged.mkdir()
+    (tmp_path / f".tmp-z.csv.{host}.{dead}.feedf00d").symlink_to(tmp_path / ".tmp-notes")  # not a file
+    for p in tmp_path.iterdir():
+        if p.name != ".tmp-y.csv.otherhost.1.deadbeef":
+            _age(p)
+    assert remove_stale_temporaries(tmp_path) == 2
+    assert remove_stale_temporaries(tmp_path, folders=("generating",)) == 1
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == sorted(kept_files + kept_dirs + [f".tmp-z.csv.{host}.{dead}.feedf00d"])
+    assert all((tmp_path / d / "keep.txt").read_text() == "mine" for d in kept_dirs)
+
+
+def test_generation_keeps_a_users_temporary_looking_files(tmp_path: Path) -> None:
+    generate("av1", tmp_path, 3, seed=1, city_grid=5)
+    (tmp_path / ".tmp-mine").mkdir()
+    (tmp_path / ".tmp-mine" / "thesis.tex").write_text("mine")
+    _age(tmp_path / ".tmp-mine")
+    with pytest.raises(FileExistsError, match=re.escape(str(tmp_path / ".tmp-mine"))):
+        generate("av1", tmp_path, 3, seed=2, city_grid=5)
+    assert (tmp_path / ".tmp-mine" / "thesis.tex").read_text() == "mine"
+
+
+def _dataset(fmt: str):
+    from proin_pyg.data.datasets import Argoverse1Dataset, Argoverse2Dataset
+
+    return Argoverse1Dataset if fmt == "av1" else Argoverse2Dataset
+
+
+@pytest.mark.parametrize("fmt", ["av1", "av2"])
+def test_rerun_with_other_arguments_keeps_the_users_files_in_processed(tmp_path: Path, fmt: str) -> None:
+    generate(fmt, tmp_path, 3, seed=1, splits={"train": 1.0}, city_grid=5)
+    ds = _dataset(fmt)(tmp_path, "train", log=False)
+    cache = Path(ds.processed_dir)
+    assert len(list(cache.glob("*.scene"))) == 3
+    mine = {cache / "notes.txt": b"mine", cache / "fake.scene": b"not a processed scene",
+            tmp_path / "processed" / "README": b"my cache notes",
+            tmp_path / "processed" / "mine" / "a.bin": b"\x00\x01"}
+    for path, data in mine.items():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    generate(fmt, tmp_path, 2, seed=2, splits={"train": 1.0}, city_grid=5)
+    assert all(path.read_bytes() == data for path, data in mine.items())
+    left = sorted(p.relative_to(tmp_path / "processed").as_posix()
+                  for p in (tmp_path / "processed").rglob("*") if p.is_file())
+    assert left == sorted(p.relative_to(tmp_path / "processed").as_posix() for p in mine)
+    assert len(_dataset(fmt)(tmp_path, "train", log=False)) == 2  # rebuilt from the new files
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 23 item 11: bad arguments are one-line errors before any work
+# ------------------------------------------------------------------------------------------------
+BAD_SYNTH_ARGS = {
+    "no scenes": (["--scenes", "0"], "--scenes"),
+    "negative scenes": (["--scenes", "-5"], "--scenes"),
+    "negative split": (["--splits", "train=-1,val=1"], "--splits"),
+    "all splits zero": (["--splits", "train=0,val=0"], "--splits"),
+    "split not a number": (["--splits", "train=abc"], "--splits"),
+    "unknown split": (["--splits", "holdout=1"], "--splits"),
+    "no city": (["--city-grid", "0"], "--city-grid"),
+    "city without a junction to start from": (["--city-grid", "4"], "--city-grid"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_SYNTH_ARGS))
+def test_synth_refuses_bad_arguments_in_one_line_before_any_work(
+        tmp_path: Path, case: str, capsys: pytest.CaptureFixture[str]) -> None:
+    extra, option = BAD_SYNTH_ARGS[case]
+    out = tmp_path / "out"
+    argv = ["--format", "av1", "--out", str(out), "--scenes", "3", "--seed", "0", *extra]
+    with pytest.raises(SystemExit) as exit_:
+        main_synth(argv)
+    assert exit_.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("proin synth: error: ") and option in last, last
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    ({"num_scenes": 0}, "num_scenes"), ({"num_scenes": -5}, "num_scenes"),
+    ({"splits": {"train": -1.0, "val": 1.0}}, "splits"), ({"splits": {"train": 0.0}}, "splits"),
+    ({"splits": {"train": float("nan")}}, "splits"), ({"city_grid": 0}, "city_grid"),
+    ({"city_grid": 4}, "city_grid")])
+def test_generate_refuses_bad_arguments_before_any_work(tmp_path: Path, kwargs: dict, word: str) -> None:
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    args = {"num_scenes": 3, "city_grid": 5, **kwargs}
+    with pytest.raises(ValueError, match=word):
+        generate("av1", tmp_path / "out", args.pop("num_scenes"), seed=0, **args)
+    assert not (tmp_path / "out").exists()
+    if "num_scenes" in kwargs:
+        with pytest.raises(ValueError, match=word):
+            GeneratedDataModule(format="av1", root=str(tmp_path / "dm"), num_scenes=kwargs["num_scenes"])
+        assert not (tmp_path / "dm").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 23 item 12: the generated data module tests on the split generation wrote
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("fmt, folder", [("av1", "test_obs"), ("av2", "test")])
+def test_generated_module_default_test_split_is_the_generated_one(tmp_path: Path, fmt: str, folder: str) -> None:
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    dm = GeneratedDataModule(format=fmt, root=str(tmp_path), num_scenes=10, num_modes=0)
+    assert dm.hparams.test_split == folder
+    dm.setup("test")
+    scenes = [p for p in (tmp_path / folder).rglob("*") if p.suffix in (".csv", ".parquet")]
+    assert len(dm.dataset("test")) == len(scenes) >= 1
+    assert not bool(dm.dataset("test")[0]["agent"].y_valid.any())  # observed steps only
+
+
+@pytest.mark.parametrize("fmt, key, name", [("av1", "test_split", "testing"), ("av2", "test_split", "test_obs"),
+                                            ("av1", "predict_split", "test_set")])
+def test_generated_module_names_the_splits_it_writes(tmp_path: Path, fmt: str, key: str, name: str) -> None:
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    written = "train, val, test_obs" if fmt == "av1" else "train, val, test"
+    with pytest.raises(ValueError, match=re.escape(f"{key}={name!r}") + ".*" + re.escape(written)) as err:
+        GeneratedDataModule(format=fmt, root=str(tmp_path / "r"), num_scenes=10, **{key: name})
+    assert "download" not in str(err.value) and "\n" not in str(err.value)
+    assert not (tmp_path / "r").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 23 item 11: a full disk during generation names the folder and the bytes needed
+# ------------------------------------------------------------------------------------------------
+class _SmallDisk:
+    """``open`` of :mod:`proin_pyg.files` on a disk with ``free`` bytes: a write beyond fails
+    with ENOSPC, as the kernel's would."""
+
+    def __init__(self, free: int) -> None:
+        self.free = free
+
+    def __call__(self, path, mode="r", *args, **kwargs):
+        f = open(path, mode, *args, **kwargs)
+        if "w" in mode:
+            disk, real_write = self, f.write
+
+            def write(data):
+                if len(data) > disk.free:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                disk.free -= len(data)
+                return real_write(data)
+
+            f.write = write
+        return f
+
+
+@pytest.mark.parametrize("fmt", ["av1", "av2"])
+@pytest.mark.parametrize("rerun", [False, True])
+def test_disk_full_during_generation_names_the_folder_and_the_bytes_needed(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fmt: str, rerun: bool) -> None:
+    from proin_pyg import files
+
+    generate(fmt, tmp_path / "ref", 6, seed=4, city_grid=5)
+    total = sum(len(b) for b in _tree_bytes(tmp_path / "ref").values())
+    root = tmp_path / "root"
+    if rerun:
+        generate(fmt, root, 2, seed=1, city_grid=5)
+    before = _tree_bytes(root) if rerun else {}
+    monkeypatch.setattr(files, "open", _SmallDisk(total // 2), raising=False)
+    with pytest.raises(OSError) as err:
+        generate(fmt, root, 6, seed=4, city_grid=5)
+    message = str(err.value)
+    assert err.value.errno == errno.ENOSPC and str(root) in message and "\n" not in message
+    assert ".tmp-" not in message  # the file by its final name, not an internal temporary
+    need = int(re.search(r"need about ([\d,]+) bytes", message)[1].replace(",", ""))
+    assert 0.6 * total <= need <= 1.6 * total, (need, total, message)
+    assert _tree_bytes(root) == before  # nothing half written: the old tree (or nothing) as it was
+    assert not [p for p in root.iterdir() if p.name.startswith(".tmp-")]
