@@ -153,11 +153,11 @@ def remove_dead_temporaries_of(dest: str | os.PathLike[str]) -> int:
     longer alive (a writer killed mid-write). Temporaries of other files, of other hosts or of
     running processes, and anything else, are left alone; returns how many were removed."""
     dest = Path(dest)
-    own = re.compile(re.escape(f"{TEMP_PREFIX}{dest.name[:100]}.{_HOST}.") + r"(?P<pid>\d+)\.[0-9a-f]{8}")
     removed = 0
-    for path in (dest.parent.iterdir() if dest.parent.is_dir() else ()):
-        match = own.fullmatch(path.name)
-        if match and path.is_file() and not path.is_symlink() and not _pid_alive(int(match["pid"])):
+    for path in (dest.parent.glob(TEMP_PREFIX + "*") if dest.parent.is_dir() else ()):
+        match = _TEMP_RE.match(path.name)
+        if (match and match["name"] == dest.name[:100] and match["host"] == _HOST
+                and stat.S_ISREG(path.lstat().st_mode) and not _pid_alive(int(match["pid"]))):
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
                 removed += 1
