@@ -150,9 +150,10 @@ def test_an_agent_without_a_full_future_is_left_out_and_counted() -> None:
     valid = torch.ones(3, F, dtype=torch.bool)
     valid[2, 1] = False
     out = _scene(torch.cat([traj, extra]), [0.6, 0.2], y=y, valid=valid)
-    ref = _scene(traj, [0.6, 0.2])
-    for key in ("avgMinFDE", "avgMinADE", "avgBrierMinFDE", "best"):
-        assert out[key].item() == pytest.approx(ref[key].item()), key
+    # the values of the two-agent scene (test_best_world_is_the_smallest_mean_fde_...)
+    for key, value in (("avgMinFDE", 1.0), ("avgMinADE", 1.0), ("avgBrierMinFDE", 1.5625), ("best", 1)):
+        assert out[key].item() == pytest.approx(value), key
+    assert out["collided"].tolist() == [False, False, False]
     assert out["counted"].tolist() == [True, True, False] and out["num_agents"].tolist() == [2]
     metric = ActorMissRate(k=1)
     metric.update(torch.cat([traj, extra]), torch.tensor([[0.6, 0.2]]), y, valid)
