@@ -54,3 +54,26 @@ def read_checkpoint(path: str | os.PathLike[str], map_location: Any = "cpu",
     if missing:
         raise CheckpointError(f"{path}: not a usable checkpoint: missing {', '.join(map(repr, missing))}")
     return ckpt
+
+
+def weights_mismatch(expected: dict[str, Any], saved: dict[str, Any]) -> str:
+    """One line on how the ``saved`` state dict differs from the ``expected`` one (shapes and keys),
+    instead of Lightning's one line per tensor: counts, and the first of each kind by name.
+
+    Args:
+        expected: the state dict of the module built here; saved: the checkpoint's.
+    """
+    shapes = [k for k in expected if k in saved and hasattr(saved[k], "shape")
+              and tuple(saved[k].shape) != tuple(expected[k].shape)]
+    missing = [k for k in expected if k not in saved]
+    unexpected = [k for k in saved if k not in expected]
+    parts = []
+    if shapes:
+        k = shapes[0]
+        parts.append(f"{len(shapes)} tensors of another shape (first {k}: checkpoint "
+                     f"{list(saved[k].shape)}, here {list(expected[k].shape)})")
+    if missing:
+        parts.append(f"{len(missing)} missing (first {missing[0]})")
+    if unexpected:
+        parts.append(f"{len(unexpected)} unexpected (first {unexpected[0]})")
+    return "; ".join(parts) or "the tensors do not fit"

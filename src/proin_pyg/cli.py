@@ -19,10 +19,11 @@ from pathlib import Path
 from typing import Any
 
 from lightning.pytorch import LightningDataModule, LightningModule
-from jsonargparse import ActionYesNo
+from jsonargparse import ActionYesNo, Namespace
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from proin_pyg.checks import DATA_FIXED_ARGS, network_mismatches
+from proin_pyg.cli_checkpoint import apply_checkpoint, resolve_ckpt_path, typed_options
 
 NETWORK = "model.init_args.model"  #: the network inside ProInModule, in the parsed config
 
@@ -77,30 +78,39 @@ class ProInCLI(LightningCLI):
             parser.set_defaults(weights_only=True)
         return parser
 
-    def _parse_ckpt_path(self) -> None:
-        # Lightning reads --ckpt_path here (weights_only=True) for its hyper-parameters; check it
-        # first so that a refused or corrupted file is an error naming it and what is wrong.
-        subcommand = self.config.get("subcommand")
-        path = self.config[subcommand].get("ckpt_path") if subcommand else None
-        if isinstance(path, str) and os.path.isfile(path):
-            from proin_pyg.checkpoint import read_checkpoint
+    def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
+        # remember what was typed: with --ckpt_path a typed network value is refused, a -c one replaced
+        typed = list(sys.argv[1:] if args is None else args) if not isinstance(args, (dict, Namespace)) else []
+        self._typed = typed_options(typed)
+        super().parse_arguments(parser, args)
 
-            read_checkpoint(path)
-        super()._parse_ckpt_path()
+    def _parse_ckpt_path(self) -> None:
+        # Lightning would merge the checkpoint's hyper-parameters over the config here (beating
+        # what was typed, choosing paths, importing their _class_path). Instead: the file is read
+        # with weights_only=True and checked (refused, corrupted: an error naming it), and only
+        # the network's shape is taken from it (proin_pyg.cli_checkpoint).
+        subcommand = self.config.get("subcommand")
+        if not subcommand:
+            return
+        config = self.config[subcommand]
+        path = resolve_ckpt_path(config, self.parser.error)
+        if path is not None:
+            apply_checkpoint(config, path, getattr(self, "_typed", set()), self.parser.error)
 
     def after_instantiate_classes(self) -> None:
         share_log_version(getattr(self.trainer, "loggers", []))
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-        parser.add_argument("--test_after_fit", action=ActionYesNo, default=False,
+        parser.add_argument("--test_after_fit", action=ActionYesNo, nargs="?", default=False,
                             help="after fit, test the best checkpoint (writes test_metrics.json)")
-        parser.add_argument("--keep_freed_memory", action=ActionYesNo, default=False,
+        parser.add_argument("--keep_freed_memory", action=ActionYesNo, nargs="?", default=False,
                             help="CPU jobs: let glibc's malloc reuse freed blocks (faster, more memory) and "
                                  "tip where jemalloc/tcmalloc would do better (conf/lean.yaml sets it; "
                                  "ignored on GPUs)")
         for key in DATA_FIXED_ARGS:
-            parser.link_arguments(("data", NETWORK), f"{NETWORK}.init_args.{key}",
-                                  compute_fn=functools.partial(network_arg_from_data, key),
+            rule = functools.partial(network_arg_from_data, key)
+            rule.__name__ = f"{key} of the data module"  # type: ignore[attr-defined]  # --help shows it
+            parser.link_arguments(("data", NETWORK), f"{NETWORK}.init_args.{key}", compute_fn=rule,
                                   apply_on="parse")
 
     def instantiate_classes(self) -> None:

@@ -7,7 +7,6 @@ run continues in the same stage at the same learning rate.
 """
 from __future__ import annotations
 
-import importlib
 import inspect
 import json
 import logging
@@ -25,7 +24,7 @@ from torchmetrics import MetricCollection
 
 from proin_pyg import report
 from proin_pyg.baselines import ConstantVelocity
-from proin_pyg.checkpoint import CheckpointError, read_checkpoint
+from proin_pyg.checkpoint import CheckpointError, read_checkpoint, weights_mismatch
 from proin_pyg.checks import (DATA_FIXED_ARGS, network_mismatches, non_finite_inputs, sanitize_inputs,
                               scenario_names)
 from proin_pyg.ensemble import FEATURES, ensemble_heads
@@ -33,10 +32,14 @@ from proin_pyg.files import atomic_write_text
 from proin_pyg.io.frames import to_world_batched
 from proin_pyg.losses import ProInLoss
 from proin_pyg.metrics import BranchStats, format_branch_table, forecasting_metric_collection
+from proin_pyg.registry import RUNTIME_ARGS, check_hyper_parameters, init_args_problem, network_class
 from proin_pyg.report import ScenarioReport
 from proin_pyg.schedule import PAPER_LR_SCHEDULE, PAPER_STAGE2_START, lr_at, validate_schedule
 
 log = logging.getLogger(__name__)
+
+#: constructor arguments that are paths: never taken from a checkpoint
+PATH_HPARAMS = ("metrics_dir",)
 
 
 def focal_predictions(batch: HeteroData, traj: Tensor, prob: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -133,6 +136,13 @@ class ProInModule(LightningModule):
         if wrong:
             raise ValueError("the checkpoint's network was built for other data than this run's: "
                              + "; ".join(wrong) + ". Use the data config the checkpoint was trained with")
+        runtime = RUNTIME_ARGS.get(type(self.model), frozenset())
+        shape = {k: v for k, v in saved.items() if k not in runtime and k not in DATA_FIXED_ARGS}
+        wrong = network_mismatches(current, shape, names=("this run", "checkpoint"))
+        if wrong:
+            raise ValueError("the checkpoint's network has another shape than this run's: " + "; ".join(wrong)
+                             + ". Build the network with the checkpoint's values (the CLI takes them from "
+                             "--ckpt_path when the option is not typed; in Python: ProInModule.load)")
         old_bias = [k for k in checkpoint.get("state_dict", {}) if k.endswith("phi3.lin2.bias")]
         fitting = self._trainer is not None and self.trainer.state.fn == "fit"
         if old_bias and fitting and checkpoint.get("optimizer_states"):
@@ -152,32 +162,47 @@ class ProInModule(LightningModule):
     def load(cls, path: str | os.PathLike[str], map_location: Any = "cpu") -> "ProInModule":
         """A module from a checkpoint alone (network rebuilt from the checkpoint), in eval mode.
 
-        The file is read with ``torch.load(weights_only=True)`` (:mod:`proin_pyg.checkpoint`).
+        The file is read with ``torch.load(weights_only=True)`` (:mod:`proin_pyg.checkpoint`). The
+        network is built only if its class is registered (:mod:`proin_pyg.registry`) and its
+        arguments are plain values its signature names; the module's hyper-parameters are taken
+        the same way, except paths (:data:`PATH_HPARAMS`: a checkpoint chooses no folder).
 
         Raises:
-            CheckpointError: naming ``path``: refused (objects beyond tensors and plain values),
-                truncated/corrupted, not a proin_pyg checkpoint, or weights that do not fit.
+            CheckpointError: naming ``path``: refused (objects beyond tensors and plain values, a
+                class or argument outside the registry), truncated/corrupted, not a proin_pyg
+                checkpoint, or weights that do not fit (one line).
         """
         ckpt = read_checkpoint(path, map_location, require=("state_dict", "proin_network"))
-        spec = ckpt["proin_network"]
-        if not (isinstance(spec, dict) and isinstance(spec.get("class_path"), str)
-                and isinstance(spec.get("init_args", {}), dict)):
-            raise CheckpointError(f"{path}: malformed 'proin_network' entry {spec!r}")
-        module_path, _, name = spec["class_path"].rpartition(".")
-        if not module_path.startswith("proin_pyg."):
-            raise CheckpointError(f"{path}: refusing to build network class {spec['class_path']!r}")
+        network_cls, init_args = network_class(ckpt["proin_network"], path)
+        hparams = check_hyper_parameters(ckpt.get("hyper_parameters"), path)
+        names = inspect.signature(cls.__init__).parameters
+        hparams = {k: v for k, v in hparams.items()
+                   if k in names and k not in ("self", "model", "loss") and k not in PATH_HPARAMS}
+        problem = init_args_problem(cls, hparams, "hyper_parameters")
+        if problem:
+            raise CheckpointError(f"{path}: refused: {problem}")
         try:
-            network = getattr(importlib.import_module(module_path), name)(**spec.get("init_args", {}))
-        except (ImportError, AttributeError, TypeError, ValueError) as err:
-            raise CheckpointError(f"{path}: cannot build network {spec['class_path']}: {err}") from err
-        hparams = {k: v for k, v in (ckpt.get("hyper_parameters") or {}).items()
-                   if k in inspect.signature(cls.__init__).parameters and k not in ("model", "loss")}
-        module = cls(network, **hparams)
+            module = cls(network_cls(**init_args), **hparams)
+        except (TypeError, ValueError) as err:
+            raise CheckpointError(f"{path}: cannot build the network {ckpt['proin_network']['class_path']} "
+                                  f"or its module from the checkpoint's arguments: {err}") from err
+        state = ckpt["state_dict"]
+        if not isinstance(state, dict) or any(not isinstance(v, torch.Tensor) for v in state.values()):
+            raise CheckpointError(f"{path}: malformed 'state_dict': not a dict of tensors")
         try:
-            module.load_state_dict(ckpt["state_dict"])
+            module.load_state_dict(state)
         except (RuntimeError, TypeError, AttributeError) as err:
-            raise CheckpointError(f"{path}: the weights do not fit {spec['class_path']}: {err}") from err
+            raise CheckpointError(f"{path}: the weights do not fit {ckpt['proin_network']['class_path']}: "
+                                  f"{weights_mismatch(module.state_dict(), state)}") from err
         return module.eval()
+
+    @classmethod
+    def load_from_checkpoint(cls, checkpoint_path: Any, *args: Any, **kwargs: Any) -> Any:  # type: ignore[override]
+        """Lightning's loader, after a check that the checkpoint's hyper-parameters name only the
+        project's module and Lightning's own instantiator (Lightning imports both from them)."""
+        if isinstance(checkpoint_path, (str, os.PathLike)):
+            check_hyper_parameters(read_checkpoint(checkpoint_path).get("hyper_parameters"), checkpoint_path)
+        return super().load_from_checkpoint(checkpoint_path, *args, **kwargs)
 
     # ------------------------------------------------------------------ helpers
     @property
