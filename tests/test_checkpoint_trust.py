@@ -286,3 +286,55 @@ def test_resuming_a_network_of_another_size_is_one_line_saying_what_to_do() -> N
     message = str(err.value)
     assert "\n" not in message and "hidden: this run 8, checkpoint 16" in message and "size mismatch" not in message
     ProInModule(ProIn(hidden=16, kernels="reference")).on_load_checkpoint(checkpoint)  # runtime choice: fine
+
+
+# ---- item 12 / 13: where outputs go, and saying so -----------------------------------------------
+
+
+@pytest.mark.parametrize("config", ["av1.yaml", "demo.yaml"])
+def test_default_root_dir_moves_every_output(config: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from lightning.pytorch import LightningDataModule, LightningModule
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from proin_pyg.cli import ProInCLI
+    from proin_pyg.io.prediction_writer import SubmissionWriter
+
+    monkeypatch.chdir(tmp_path)
+    moved = str(tmp_path / "elsewhere")
+    cli = ProInCLI(LightningModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
+                   run=False, args=["-c", str(REPO / "conf" / config), f"--trainer.default_root_dir={moved}"],
+                   auto_configure_optimizers=False)
+    trainer = cli.trainer
+    assert trainer.default_root_dir == moved
+    assert trainer.loggers and all(Path(lg.save_dir) == Path(moved) for lg in trainer.loggers)
+    for cb in trainer.callbacks:
+        if isinstance(cb, ModelCheckpoint) and cb.dirpath is not None:
+            assert Path(cb.dirpath).is_relative_to(moved), cb.dirpath
+        if isinstance(cb, SubmissionWriter):
+            assert Path(cb.output).is_relative_to(moved), cb.output
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.slow
+def test_fit_test_and_predict_say_where_their_outputs_went(tmp_path: Path, generated_root: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.chdir(tmp_path)
+    common = ["-c", DEMO, "--data.init_args.root", str(generated_root), *DEMO_ARGS, "--trainer.limit_test_batches", "1",
+              "--trainer.limit_predict_batches", "1"]
+    writer = ('[{"class_path": "proin_pyg.io.prediction_writer.SubmissionWriter", '
+              '"init_args": {"format": "av1", "output": "runs/demo/sub.h5"}}]')
+    main(["fit", *common, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1",
+          "--trainer.limit_val_batches", "1"])
+    out = capsys.readouterr().out
+    said = dict(line.strip().split(": ", 1) for line in out.split("fit: outputs\n")[1].splitlines() if ": " in line)
+    last = Path(said["checkpoint (latest)"])
+    assert last.name == "last.ckpt" and last.is_file()
+    assert Path(said["checkpoint (best by val_brier_minFDE_6)"]).is_file()
+    assert Path(said["test metrics"]).is_file() and Path(said["logs"]).is_dir()
+    main(["test", *common, "--ckpt_path", str(last)])
+    out = capsys.readouterr().out.split("test: outputs\n")[1]
+    assert Path(out.split("test metrics: ")[1].split()[0]).is_file()
+    main(["predict", *common, "--ckpt_path", str(last), "--trainer.callbacks+", writer])
+    out = capsys.readouterr().out.split("predict: outputs\n")[1]
+    assert "submission: runs/demo/sub.h5" in out and (tmp_path / "runs/demo/sub.h5").is_file()

@@ -23,7 +23,7 @@ from jsonargparse import ActionYesNo, Namespace
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from proin_pyg.checks import DATA_FIXED_ARGS, network_mismatches
-from proin_pyg.cli_checkpoint import apply_checkpoint, resolve_ckpt_path, typed_options
+from proin_pyg.cli_checkpoint import apply_checkpoint, move_outputs, pop_option, resolve_ckpt_path, typed_options
 
 NETWORK = "model.init_args.model"  #: the network inside ProInModule, in the parsed config
 
@@ -80,9 +80,17 @@ class ProInCLI(LightningCLI):
 
     def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
         # remember what was typed: with --ckpt_path a typed network value is refused, a -c one replaced
-        typed = list(sys.argv[1:] if args is None else args) if not isinstance(args, (dict, Namespace)) else []
-        self._typed = typed_options(typed)
-        super().parse_arguments(parser, args)
+        if isinstance(args, (dict, Namespace)):
+            self._typed: set[str] = set()
+            return super().parse_arguments(parser, args)
+        argv = list(sys.argv[1:] if args is None else args)
+        self._typed = typed_options(argv)
+        # a typed --trainer.default_root_dir moves every output the configs put under theirs
+        root, argv = pop_option(argv, "trainer.default_root_dir")
+        self.config = parser.parse_args(argv)
+        if root is not None:
+            subcommand = self.config.get("subcommand")
+            move_outputs(self.config[subcommand] if subcommand else self.config, root)
 
     def _parse_ckpt_path(self) -> None:
         # Lightning would merge the checkpoint's hyper-parameters over the config here (beating
@@ -122,10 +130,50 @@ class ProInCLI(LightningCLI):
             tune_cpu_allocator(self.trainer.strategy.root_device)
 
     def after_fit(self) -> None:
-        if not self.config[self.subcommand].get("test_after_fit"):
-            return
-        best = getattr(self.trainer.checkpoint_callback, "best_model_path", "")
-        self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None, weights_only=True)
+        if self.config[self.subcommand].get("test_after_fit"):
+            best = getattr(self.trainer.checkpoint_callback, "best_model_path", "")
+            self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None, weights_only=True)
+        self._print_outputs("fit")
+
+    def after_test(self) -> None:
+        self._print_outputs("test")
+
+    def after_predict(self) -> None:
+        self._print_outputs("predict")
+
+    def _print_outputs(self, subcommand: str) -> None:
+        if self.trainer.is_global_zero:
+            lines = output_lines(self.trainer, self.model, subcommand)
+            print(f"\n{subcommand}: outputs\n" + "\n".join(f"  {line}" for line in lines))
+
+
+def output_lines(trainer: Any, module: Any, subcommand: str) -> list[str]:
+    """Where a run's outputs went, one ``what: path`` line each: checkpoints (fit), test metrics
+    (test, or fit with ``test_after_fit``), the leaderboard file (predict), logs."""
+    lines = []
+    if subcommand == "fit":
+        for cb in trainer.checkpoint_callbacks:
+            path = (getattr(cb, "best_model_path", "") or getattr(cb, "last_model_path", "")
+                    or getattr(cb, "_last_checkpoint_saved", ""))  # no monitor: the file it wrote last
+            if path:
+                what = f"best by {cb.monitor}" if getattr(cb, "monitor", None) else "latest"
+                lines.append(f"checkpoint ({what}): {path}")
+    results = getattr(module, "_results_dir", None)
+    if subcommand in ("fit", "test") and callable(results):
+        metrics = Path(results()) / "test_metrics.json"
+        if metrics.is_file():
+            lines.append(f"test metrics: {metrics}")
+    if subcommand == "predict":
+        from proin_pyg.io.prediction_writer import SubmissionWriter
+
+        for cb in trainer.callbacks:
+            if isinstance(cb, SubmissionWriter):
+                lines.append(f"submission: {cb.output}")
+                if cb.json_dir:
+                    lines.append(f"submission JSON files: {cb.json_dir}")
+    if trainer.loggers and trainer.log_dir:
+        lines.append(f"logs: {trainer.log_dir}")
+    return lines or ["none (no checkpoint callback, logger or writer is configured)"]
 
 
 def share_log_version(loggers: Sequence[Any]) -> None:

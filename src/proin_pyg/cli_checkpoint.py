@@ -139,3 +139,55 @@ def apply_checkpoint(config: Namespace, path: str, typed: set[str], error: Any) 
         print(f"note: {notice} (--ckpt_path {path}: the network's shape comes from the checkpoint)",
               file=sys.stderr)
     return notices
+
+
+#: init_args of loggers, callbacks and the module that name where outputs go
+OUTPUT_KEYS = ("save_dir", "dirpath", "output", "json_dir", "metrics_dir")
+
+
+def pop_option(args: list[str], name: str) -> tuple[str | None, list[str]]:
+    """The last value typed for ``--name`` (``--name X`` or ``--name=X``) and ``args`` without it."""
+    value, rest, i = None, [], 0
+    while i < len(args):
+        token = args[i]
+        if token == f"--{name}" and i + 1 < len(args):
+            value, i = args[i + 1], i + 2
+            continue
+        if isinstance(token, str) and token.startswith(f"--{name}="):
+            value = token.split("=", 1)[1]
+        else:
+            rest.append(token)
+        i += 1
+    return value, rest
+
+
+def move_outputs(config: Namespace, root: str) -> list[str]:
+    """Set ``trainer.default_root_dir`` to ``root`` and move every output path of the config's
+    loggers, callbacks and module that lies under the old one (the configs write all their
+    outputs under it) to the same place under ``root``.
+
+    Returns:
+        the moved entries, ``'old -> new'``.
+    """
+    old = config.get("trainer.default_root_dir")
+    config["trainer.default_root_dir"] = root
+    if not old:
+        return []
+    old_path = Path(os.path.normpath(old))
+    moved = []
+    loggers = config.get("trainer.logger")
+    entries = [*(loggers if isinstance(loggers, list) else [loggers]), *(config.get("trainer.callbacks") or []),
+               config.get("model")]
+    for entry in entries:
+        init_args = entry.get("init_args") if isinstance(entry, Namespace) else None
+        if not isinstance(init_args, Namespace):
+            continue
+        for key in OUTPUT_KEYS:
+            value = init_args.get(key)
+            if not isinstance(value, str):
+                continue
+            path = Path(os.path.normpath(value))
+            if path == old_path or old_path in path.parents:
+                init_args[key] = str(Path(root) / path.relative_to(old_path))
+                moved.append(f"{value} -> {init_args[key]}")
+    return moved
