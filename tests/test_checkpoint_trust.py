@@ -338,3 +338,32 @@ def test_fit_test_and_predict_say_where_their_outputs_went(tmp_path: Path, gener
     main(["predict", *common, "--ckpt_path", str(last), "--trainer.callbacks+", writer])
     out = capsys.readouterr().out.split("predict: outputs\n")[1]
     assert "submission: runs/demo/sub.h5" in out and (tmp_path / "runs/demo/sub.h5").is_file()
+
+
+def _config_sets() -> list[list[str]]:
+    conf = REPO / "conf"
+    sets = [["av1.yaml"], ["av2.yaml"], ["demo.yaml"], ["av1.yaml", "av1_ensemble.yaml"],
+            ["av2.yaml", "av2_ensemble.yaml"], ["av1.yaml", "lean.yaml"]]
+    sets += [["av1.yaml", f"{p.parent.name}/{p.name}"] for folder in ("ablation", "experiments")
+             for p in sorted((conf / folder).glob("*.yaml"))]
+    return sets
+
+
+@pytest.mark.parametrize("configs", _config_sets(), ids=lambda c: "+".join(c))
+def test_the_checkpoint_of_every_config_loads(configs: list[str], tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """What each config's network writes into a checkpoint passes the registry and loads back."""
+    from lightning.pytorch import LightningDataModule, LightningModule
+
+    from proin_pyg.cli import ProInCLI
+
+    monkeypatch.chdir(tmp_path)
+    args = [a for c in configs for a in ("-c", str(REPO / "conf" / c))]
+    module = ProInCLI(LightningModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
+                      run=False, args=args, auto_configure_optimizers=False).model
+    checkpoint = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}
+    module.on_save_checkpoint(checkpoint)
+    torch.save(checkpoint, tmp_path / "x.ckpt")
+    loaded = ProInModule.load(tmp_path / "x.ckpt")
+    assert type(loaded.model) is type(module.model)
+    assert getattr(loaded.model, "init_args", {}) == getattr(module.model, "init_args", {})

@@ -23,9 +23,8 @@ from jsonargparse import ActionYesNo, Namespace
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from proin_pyg.checks import DATA_FIXED_ARGS, network_mismatches
-from proin_pyg.cli_checkpoint import apply_checkpoint, move_outputs, pop_option, resolve_ckpt_path, typed_options
-
-NETWORK = "model.init_args.model"  #: the network inside ProInModule, in the parsed config
+from proin_pyg.cli_checkpoint import (NETWORK, apply_checkpoint, move_outputs, pop_option, resolve_ckpt_path,
+                                      typed_options)
 
 
 def _class_of(class_path: str) -> type:
@@ -65,7 +64,10 @@ class ProInCLI(LightningCLI):
     run ``test`` with the best checkpoint, which writes ``test_metrics.json``. Checkpoints given
     with ``--ckpt_path`` are read with ``weights_only=True`` (the default of ``--weights_only``
     here) and checked first, so a refused or corrupted file is an error naming it
-    (:func:`proin_pyg.checkpoint.read_checkpoint`).
+    (:func:`proin_pyg.checkpoint.read_checkpoint`, :mod:`proin_pyg.registry`). Only the network's
+    shape is taken from such a checkpoint; options and paths come from the config and the command
+    line (:mod:`proin_pyg.cli_checkpoint`). A typed ``--trainer.default_root_dir`` moves the
+    outputs the configs put under theirs; ``fit``, ``test`` and ``predict`` end by listing them.
 
     Links the network's data-fixed arguments (:data:`~proin_pyg.checks.DATA_FIXED_ARGS`: history and
     future lengths, lane attributes, type vocabulary, dilations, modes) to the data module's
