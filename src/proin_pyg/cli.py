@@ -19,12 +19,12 @@ from pathlib import Path
 from typing import Any
 
 from lightning.pytorch import LightningDataModule, LightningModule
-from jsonargparse import ActionYesNo
+from jsonargparse import ActionYesNo, Namespace
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from proin_pyg.checks import DATA_FIXED_ARGS, network_mismatches
-
-NETWORK = "model.init_args.model"  #: the network inside ProInModule, in the parsed config
+from proin_pyg.cli_checkpoint import (NETWORK, apply_checkpoint, move_outputs, pop_option, resolve_ckpt_path,
+                                      typed_options)
 
 
 def _class_of(class_path: str) -> type:
@@ -64,7 +64,10 @@ class ProInCLI(LightningCLI):
     run ``test`` with the best checkpoint, which writes ``test_metrics.json``. Checkpoints given
     with ``--ckpt_path`` are read with ``weights_only=True`` (the default of ``--weights_only``
     here) and checked first, so a refused or corrupted file is an error naming it
-    (:func:`proin_pyg.checkpoint.read_checkpoint`).
+    (:func:`proin_pyg.checkpoint.read_checkpoint`, :mod:`proin_pyg.registry`). Only the network's
+    shape is taken from such a checkpoint; options and paths come from the config and the command
+    line (:mod:`proin_pyg.cli_checkpoint`). A typed ``--trainer.default_root_dir`` moves the
+    outputs the configs put under theirs; ``fit``, ``test`` and ``predict`` end by listing them.
 
     Links the network's data-fixed arguments (:data:`~proin_pyg.checks.DATA_FIXED_ARGS`: history and
     future lengths, lane attributes, type vocabulary, dilations, modes) to the data module's
@@ -77,30 +80,47 @@ class ProInCLI(LightningCLI):
             parser.set_defaults(weights_only=True)
         return parser
 
-    def _parse_ckpt_path(self) -> None:
-        # Lightning reads --ckpt_path here (weights_only=True) for its hyper-parameters; check it
-        # first so that a refused or corrupted file is an error naming it and what is wrong.
-        subcommand = self.config.get("subcommand")
-        path = self.config[subcommand].get("ckpt_path") if subcommand else None
-        if isinstance(path, str) and os.path.isfile(path):
-            from proin_pyg.checkpoint import read_checkpoint
+    def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
+        # remember what was typed: with --ckpt_path a typed network value is refused, a -c one replaced
+        if isinstance(args, (dict, Namespace)):
+            self._typed: set[str] = set()
+            return super().parse_arguments(parser, args)
+        argv = list(sys.argv[1:] if args is None else args)
+        self._typed = typed_options(argv)
+        # a typed --trainer.default_root_dir moves every output the configs put under theirs
+        root, argv = pop_option(argv, "trainer.default_root_dir")
+        self.config = parser.parse_args(argv)
+        if root is not None:
+            subcommand = self.config.get("subcommand")
+            move_outputs(self.config[subcommand] if subcommand else self.config, root)
 
-            read_checkpoint(path)
-        super()._parse_ckpt_path()
+    def _parse_ckpt_path(self) -> None:
+        # Lightning would merge the checkpoint's hyper-parameters over the config here (beating
+        # what was typed, choosing paths, importing their _class_path). Instead: the file is read
+        # with weights_only=True and checked (refused, corrupted: an error naming it), and only
+        # the network's shape is taken from it (proin_pyg.cli_checkpoint).
+        subcommand = self.config.get("subcommand")
+        if not subcommand:
+            return
+        config = self.config[subcommand]
+        path = resolve_ckpt_path(config, self.parser.error)
+        if path is not None:
+            apply_checkpoint(config, path, getattr(self, "_typed", set()), self.parser.error)
 
     def after_instantiate_classes(self) -> None:
         share_log_version(getattr(self.trainer, "loggers", []))
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-        parser.add_argument("--test_after_fit", action=ActionYesNo, default=False,
+        parser.add_argument("--test_after_fit", action=ActionYesNo, nargs="?", default=False,
                             help="after fit, test the best checkpoint (writes test_metrics.json)")
-        parser.add_argument("--keep_freed_memory", action=ActionYesNo, default=False,
+        parser.add_argument("--keep_freed_memory", action=ActionYesNo, nargs="?", default=False,
                             help="CPU jobs: let glibc's malloc reuse freed blocks (faster, more memory) and "
                                  "tip where jemalloc/tcmalloc would do better (conf/lean.yaml sets it; "
                                  "ignored on GPUs)")
         for key in DATA_FIXED_ARGS:
-            parser.link_arguments(("data", NETWORK), f"{NETWORK}.init_args.{key}",
-                                  compute_fn=functools.partial(network_arg_from_data, key),
+            rule = functools.partial(network_arg_from_data, key)
+            rule.__name__ = f"{key} of the data module"  # type: ignore[attr-defined]  # --help shows it
+            parser.link_arguments(("data", NETWORK), f"{NETWORK}.init_args.{key}", compute_fn=rule,
                                   apply_on="parse")
 
     def instantiate_classes(self) -> None:
@@ -112,10 +132,50 @@ class ProInCLI(LightningCLI):
             tune_cpu_allocator(self.trainer.strategy.root_device)
 
     def after_fit(self) -> None:
-        if not self.config[self.subcommand].get("test_after_fit"):
-            return
-        best = getattr(self.trainer.checkpoint_callback, "best_model_path", "")
-        self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None, weights_only=True)
+        if self.config[self.subcommand].get("test_after_fit"):
+            best = getattr(self.trainer.checkpoint_callback, "best_model_path", "")
+            self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None, weights_only=True)
+        self._print_outputs("fit")
+
+    def after_test(self) -> None:
+        self._print_outputs("test")
+
+    def after_predict(self) -> None:
+        self._print_outputs("predict")
+
+    def _print_outputs(self, subcommand: str) -> None:
+        if self.trainer.is_global_zero:
+            lines = output_lines(self.trainer, self.model, subcommand)
+            print(f"\n{subcommand}: outputs\n" + "\n".join(f"  {line}" for line in lines))
+
+
+def output_lines(trainer: Any, module: Any, subcommand: str) -> list[str]:
+    """Where a run's outputs went, one ``what: path`` line each: checkpoints (fit), test metrics
+    (test, or fit with ``test_after_fit``), the leaderboard file (predict), logs."""
+    lines = []
+    if subcommand == "fit":
+        for cb in trainer.checkpoint_callbacks:
+            path = (getattr(cb, "best_model_path", "") or getattr(cb, "last_model_path", "")
+                    or getattr(cb, "_last_checkpoint_saved", ""))  # no monitor: the file it wrote last
+            if path:
+                what = f"best by {cb.monitor}" if getattr(cb, "monitor", None) else "latest"
+                lines.append(f"checkpoint ({what}): {path}")
+    results = getattr(module, "_results_dir", None)
+    if subcommand in ("fit", "test") and callable(results):
+        metrics = Path(results()) / "test_metrics.json"
+        if metrics.is_file():
+            lines.append(f"test metrics: {metrics}")
+    if subcommand == "predict":
+        from proin_pyg.io.prediction_writer import SubmissionWriter
+
+        for cb in trainer.callbacks:
+            if isinstance(cb, SubmissionWriter):
+                lines.append(f"submission: {cb.output}")
+                if cb.json_dir:
+                    lines.append(f"submission JSON files: {cb.json_dir}")
+    if trainer.loggers and trainer.log_dir:
+        lines.append(f"logs: {trainer.log_dir}")
+    return lines or ["none (no checkpoint callback, logger or writer is configured)"]
 
 
 def share_log_version(loggers: Sequence[Any]) -> None:
