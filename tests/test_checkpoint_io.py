@@ -129,7 +129,6 @@ def test_every_config_saves_checkpoints_atomically(configs: tuple[str, ...], tmp
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     """The trainer every config builds (and bench/table.py's run yaml) saves through AtomicCheckpointIO,
     and its checkpoint loads."""
-    import importlib.util
     import json
 
     from test_config import build
@@ -137,9 +136,8 @@ def test_every_config_saves_checkpoints_atomically(configs: tuple[str, ...], tmp
     args = []
     for name in configs:
         if name == "bench run":
-            spec = importlib.util.spec_from_file_location("bench_table_for_ckpt_io", REPO / "bench" / "table.py")
-            table = sys.modules.setdefault(spec.name, importlib.util.module_from_spec(spec))
-            spec.loader.exec_module(table)
+            from proin_pyg import tables as table
+
             text = table.run_yaml(tmp_path / "run", 0, "root", None)
             assert _configured_io_of(json.loads(text))["class_path"].endswith("AtomicCheckpointIO")
             (tmp_path / "run.yaml").write_text(text)

@@ -1,8 +1,6 @@
 """bench/ensemble_heads.py: every hydra head alone, their k-means ensemble and the oracle."""
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
@@ -10,14 +8,12 @@ import torch
 from torch_geometric.loader import DataLoader
 
 from graphs import random_scene
+from proin_pyg import ensemble_report as heads
 from proin_pyg.metrics import displacement_errors
 from proin_pyg.module import ProInModule
 from proin_pyg.nn import ProIn
 
 REPO = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("bench_ensemble_heads", REPO / "bench" / "ensemble_heads.py")
-heads = sys.modules.setdefault("bench_ensemble_heads", importlib.util.module_from_spec(_spec))
-_spec.loader.exec_module(heads)
 
 
 def _min_fde(traj: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -87,17 +87,14 @@ def _checkpoint_entries(config: dict | None) -> list[dict]:
 
 def _configs() -> dict[str, list[dict]]:
     """{config name: its ModelCheckpoint entries} for every conf/*.yaml with one, and bench/table.py's run yaml."""
-    import importlib.util
     import json
-    import sys
 
     import yaml
 
     repo = Path(__file__).resolve().parents[1]
     configs = {p.name: yaml.safe_load(p.read_text()) for p in sorted((repo / "conf").glob("*.yaml"))}
-    spec = importlib.util.spec_from_file_location("bench_table_for_resume", repo / "bench" / "table.py")
-    table = sys.modules.setdefault(spec.name, importlib.util.module_from_spec(spec))  # dataclasses look it up
-    spec.loader.exec_module(table)
+    from proin_pyg import tables as table
+
     configs["bench/table.py run"] = json.loads(table.run_yaml(Path("run"), 0, "root", None))
     return {name: entries for name, c in configs.items() if (entries := _checkpoint_entries(c))}
 

@@ -1,21 +1,17 @@
 """bench/table.py: config rows x seeds as resumable ``proin fit`` runs, then mean ± std per row."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from proin_pyg import tables as table
 from proin_pyg.cli import main as proin
 
 REPO = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("bench_table", REPO / "bench" / "table.py")
-table = sys.modules.setdefault("bench_table", importlib.util.module_from_spec(_spec))
-_spec.loader.exec_module(table)
 
 #: the generated root of the fixture, a tiny network, one epoch of one batch
 FAST = ["--data.init_args.num_scenes", "40", "--data.init_args.seed", "3", "--data.init_args.batch_size", "4",

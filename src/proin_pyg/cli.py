@@ -198,6 +198,8 @@ TOOLS: dict[str, tuple[str, str]] = {
     "plot": ("proin_pyg.plot_cli", "main_plot"),
     "forecast": ("proin_pyg.forecast", "main_forecast"),
     "malloc": ("proin_pyg.memory", "main_malloc"),
+    "table": ("proin_pyg.tables", "main"),
+    "ensemble-heads": ("proin_pyg.ensemble_report", "main"),
 }
 
 
@@ -211,6 +213,8 @@ COMMAND_HELP: dict[str, str] = {
     "plot": "plots of a checkpoint's forecasts and M2A attention maps (Fig. 4) for dataset scenes",
     "synth": "generate scenarios in the official AV1 / AV2 file formats",
     "malloc": "print the environment that runs a command with jemalloc or tcmalloc",
+    "table": "the paper's tables from configs: rows x seeds of resumable runs, then mean ± std and paired intervals",
+    "ensemble-heads": "a self-ensemble checkpoint's heads alone against their k-means ensemble",
 }
 
 
