@@ -346,3 +346,62 @@ def test_a_broken_city_map_is_parsed_once_for_all_its_scenes(pit_root: Path, av1
     ds = av1_dataset(pit_root)
     assert len(ds.skipped) == 7 and len(calls) == 1
     assert all(problem.startswith(f"{xml}: malformed XML") for problem in ds.skipped.values())
+
+
+# ---- AV1 ids and timing (issue 23 item 9) -----------------------------------------------------
+
+
+def test_av1_stems_the_h5_cannot_hold_are_skipped_naming_them(pit_root: Path) -> None:
+    """Stems beyond 2^53 collide in the float64 h5 column; a 251-digit stem is refused for its
+    length (not as a bad folder), all before any scene is read."""
+    data = pit_root / "train" / "data"
+    long = "1" * 251
+    for name in (str(2**53), str(2**53 + 1), "99999999999999999999", long):
+        shutil.copy(data / "3700.csv", data / f"{name}.csv")
+    with pytest.raises(ScenarioError, match=f"{2**53 + 1}.csv: sequence id {2**53 + 1} is beyond 2\\^53"):
+        av1_dataset(pit_root, strict=True)
+    ds = av1_dataset(pit_root)
+    assert ds.scenario_ids == ["3700", "3861", str(2**53)]
+    assert sorted(ds.skipped) == sorted([str(2**53 + 1), "99999999999999999999", long])
+    assert "251 digits" in ds.skipped[long] and "folder" not in ds.skipped[long]
+    assert all("2^53" in p for p in ds.skipped.values())
+    assert len(ds.processing_stats["task_s"]) == 3  # the refused three were never read
+
+
+def _regrid(frame: pd.DataFrame, mapping) -> None:
+    """Replace each distinct TIMESTAMP t (step i, in sorted order) by ``mapping(i, t0)``."""
+    steps = {t: i for i, t in enumerate(sorted(frame.TIMESTAMP.unique()))}
+    t0 = min(steps)
+    frame["TIMESTAMP"] = [mapping(steps[t], t0) for t in frame.TIMESTAMP]
+
+
+@pytest.mark.parametrize("case", ["one_second_apart", "gap_of_five_seconds"])
+def test_av1_timestamps_off_the_10hz_grid_are_counted_skips(pit_root: Path, case: str) -> None:
+    path = pit_root / "train" / "data" / "3700.csv"
+
+    def edit(frame: pd.DataFrame) -> None:
+        if case == "one_second_apart":
+            _regrid(frame, lambda i, t0: t0 + 1.0 * i)
+        else:  # two recordings joined: 5 s between the history and the future
+            _regrid(frame, lambda i, t0: t0 + 0.1 * i + 5.0 * (i >= 20))
+    edit_csv(path, edit)
+    assert pd.read_csv(path).TIMESTAMP.nunique() == 50
+    ds = av1_dataset(pit_root)
+    assert ds.scenario_ids == ["3861"]
+    problem = skipped_problem(ds, "3700")
+    assert "10 Hz" in problem
+    with pytest.raises(ScenarioError, match=f"^{path}: .*10 Hz"):
+        av1.read_av1_csv(path)
+
+
+def test_av1_timestamp_jitter_of_the_real_data_is_accepted(pit_root: Path) -> None:
+    """Real AV1 files are not on an exact grid: in argoverse1-3k, train/data/2464.csv has
+    intervals ... 0.112, 0.010, 0.099, 0.193 ... (an extra frame, then a dropped one), and
+    1001.csv steps of about 0.13 s; steps are ranks of the distinct timestamps (FORMATS.md A1.3)."""
+    path = pit_root / "train" / "data" / "3700.csv"
+    jitter = np.full(49, 0.1)
+    jitter[44:47] = [0.01, 0.099, 0.193]
+    times = np.concatenate([[0.0], np.cumsum(jitter * 1.3)])
+    edit_csv(path, lambda frame: _regrid(frame, lambda i, t0: t0 + times[i]))
+    ds = av1_dataset(pit_root)
+    assert ds.scenario_ids == ["3700", "3861"] and not ds.skipped

@@ -206,3 +206,19 @@ def test_av2_parquet_schema_matches_pandas_writer(tmp_path):
         pytest.skip("this pandas writes string, not large_string")
     assert ours.equals(official, check_metadata=False)
     assert str(ours) == str(official)
+
+
+@pytest.mark.parametrize("seq_id", [2**53 + 1, 10**20 - 1, -(2**53) - 1])
+def test_av1_h5_refuses_ids_float64_cannot_hold(tmp_path, seq_id):
+    """Issue 23 item 9: the h5 stores ids as float64, exact only up to 2^53 (2^53 + 1 would
+    become 2^53, 99999999999999999999 would be written as 1e+20)."""
+    with pytest.raises(ValueError, match=f"sequence id {seq_id} is beyond 2\\^53"):
+        write_av1_h5(tmp_path / "bad.h5", {seq_id: np.zeros((6, 30, 2)), 1: np.zeros((6, 30, 2))})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_av1_h5_largest_exact_id_round_trips(tmp_path):
+    path = tmp_path / "ok.h5"
+    write_av1_h5(path, {2**53: np.zeros((6, 30, 2)), 2**53 - 1: np.ones((6, 30, 2))})
+    preds, _ = read_av1_h5(path)
+    assert sorted(preds) == [2**53 - 1, 2**53]

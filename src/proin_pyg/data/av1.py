@@ -54,13 +54,41 @@ def _dictionary_codes(column: pa.ChunkedArray) -> tuple[list[str], np.ndarray]:
     return array.dictionary.to_pylist(), array.indices.to_numpy()
 
 
+#: Bounds of a 10 Hz file's intervals between distinct timestamps (s). The real files are not on
+#: an exact grid: over the 3,317 CSVs of argoverse1-3k and the shared samples, the median interval
+#: of a file lies in 0.098-0.291 s and the longest interval is 0.534 s (a file may hold an extra
+#: frame 0.01 s after another, then a 0.19 s gap); the bounds leave room around those.
+MEDIAN_STEP_S = (0.05, 0.5)
+MAX_STEP_S = 1.5
+
+
+def check_10hz(path: str, times: np.ndarray) -> None:
+    """Raise :class:`ScenarioError` when the sorted distinct ``times`` [S] (s) are not a 10 Hz
+    sequence: a median interval outside :data:`MEDIAN_STEP_S` (e.g. samples 1 s apart) or an
+    interval above :data:`MAX_STEP_S` (e.g. two recordings joined); history and future would
+    then be split at the wrong time."""
+    if times.size < 2:
+        return
+    steps = np.diff(times)
+    median, longest = float(np.median(steps)), float(steps.max())
+    lo, hi = MEDIAN_STEP_S
+    if not lo <= median <= hi:
+        raise ScenarioError(path, f"TIMESTAMPs are not at 10 Hz: median interval {median:.3g} s "
+                                  f"between the {times.size} distinct timestamps (expected about 0.1 s)")
+    if longest > MAX_STEP_S:
+        at = int(steps.argmax())
+        raise ScenarioError(path, f"TIMESTAMPs are not at 10 Hz: {longest:.3g} s between steps "
+                                  f"{at} and {at + 1} (at most {MAX_STEP_S} s expected)")
+
+
 def read_av1_csv(path: str | os.PathLike[str], num_hist: int = 20,
                  num_future: int = NUM_FUTURE) -> Tracks:
     """Read one AV1 forecasting CSV (§A1) onto the step grid.
 
     The step index is the rank of each row's TIMESTAMP among the file's sorted unique timestamps;
     tracks come in sorted id order; the focal track is the single ``AGENT`` (also the only scored
-    one). A file has ``num_hist`` (test_obs) or ``num_hist + num_future`` distinct timestamps.
+    one). A file has ``num_hist`` (test_obs) or ``num_hist + num_future`` distinct timestamps,
+    about 0.1 s apart (:func:`check_10hz`).
 
     Returns:
         Tracks with positions float64 [N, S, 2] (NaN where unobserved), valid bool [N, S].
@@ -82,6 +110,7 @@ def read_av1_csv(path: str | os.PathLike[str], num_hist: int = 20,
     if num_steps not in (num_hist, num_hist + num_future):
         raise ScenarioError(path, f"{num_steps} distinct timestamps, expected {num_hist} (test) "
                                   f"or {num_hist + num_future}")
+    check_10hz(path, np.unique(ts))
 
     id_names, id_codes = _dictionary_codes(table.column("TRACK_ID"))
     track_ids, track = index_tracks(path, id_names, id_codes, step, num_steps, "TRACK_ID and TIMESTAMP")

@@ -622,14 +622,22 @@ class Argoverse1Dataset(ScenarioDataset):
         return map_files_identity(self.map_dir)
 
     def _bad_ids(self) -> dict[str, str]:
-        """CSV stems that are not an integer sequence id, or name the same id as another CSV
-        (``7.csv`` and ``007.csv``): the leaderboard file keys scenarios by that integer."""
+        """CSV stems that are not an integer sequence id, that the leaderboard h5 cannot hold
+        exactly (beyond 2^53: float64 ids), or that name the same id as another CSV (``7.csv`` and
+        ``007.csv``): the leaderboard file keys scenarios by that integer."""
+        from proin_pyg.io.av1_h5 import seq_id_problem
+
         bad: dict[str, str] = {}
         by_id: dict[int, list[str]] = {}
         for raw in self._raw:
             stem = Path(raw).stem
             if stem.isascii() and stem.isdigit():
-                by_id.setdefault(int(stem), []).append(raw)
+                seq_id = int(stem)
+                problem = seq_id_problem(seq_id)
+                if problem is None:
+                    by_id.setdefault(seq_id, []).append(raw)
+                else:
+                    bad[raw] = problem
             else:
                 bad[raw] = (f"file name {stem!r} is not an integer sequence id "
                             "(AV1 names its CSVs <seq_id>.csv)")

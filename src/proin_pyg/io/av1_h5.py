@@ -22,11 +22,30 @@ from proin_pyg.files import atomic_path
 
 DATASET_NAME = "argoverse_forecasting"
 AV1_FUTURE_STEPS = 30
+#: The ids are stored in a float64 column, which holds integers exactly only up to 2^53:
+#: 2^53 + 1 would become 2^53 (two sequences merged), 99999999999999999999 would be 1e+20.
+MAX_EXACT_SEQ_ID = 2**53
+
+
+def seq_id_problem(seq_id: int) -> str | None:
+    """Why the official h5 cannot hold ``seq_id`` exactly (None when it can)."""
+    if abs(seq_id) <= MAX_EXACT_SEQ_ID:
+        return None
+    text = str(seq_id)
+    digits = len(text.lstrip("-"))
+    shown = text if digits <= 30 else f"{text[:20]}... ({digits} digits)"
+    written = f"{float(seq_id):g}" if digits < 300 else "inf"
+    return (f"sequence id {shown} is beyond 2^53 = {MAX_EXACT_SEQ_ID}: the AV1 leaderboard h5 "
+            f"stores ids as float64, which holds integers exactly only up to 2^53 "
+            f"(this one would be written as {written})")
 
 
 def _check_seq_id(seq_id: object) -> int:
     if isinstance(seq_id, (bool, np.bool_)) or not isinstance(seq_id, (int, np.integer)):
         raise TypeError(f"AV1 sequence ids must be ints (the CSV file stem), got {seq_id!r}")
+    problem = seq_id_problem(int(seq_id))
+    if problem is not None:
+        raise ValueError(problem)
     return int(seq_id)
 
 
