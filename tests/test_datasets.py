@@ -458,3 +458,163 @@ def test_collate_scenes_in_worker_processes(av2_tmp: Path) -> None:
     batch = next(iter(dm.val_dataloader()))
     ds = dm.dataset("val")
     assert_batches_equal(batch, Batch.from_data_list([ds[i] for i in range(4)]))
+
+
+# ---- stale caches (issue 23 item 7) -------------------------------------------------------------
+
+
+def _shift_csv(path: Path, dx: float) -> None:
+    """Move every X of an AV1 CSV by ``dx`` (same rows, other content)."""
+    import pandas as pd
+
+    frame = pd.read_csv(path, dtype={"TRACK_ID": str, "OBJECT_TYPE": str, "CITY_NAME": str})
+    frame["X"] += dx
+    frame.to_csv(path, index=False, float_format="%.17g")
+
+
+def test_an_edited_csv_is_rebuilt_on_open(av1_tmp: Path, av1_root: Path, monkeypatch) -> None:
+    ds = av1(av1_tmp, av1_root)
+    before = ds[ds.scenario_ids.index("3700")]
+    csv = av1_tmp / "train" / "data" / "3700.csv"
+    _shift_csv(csv, 0.5)
+    calls = count_calls(monkeypatch)
+    ds = av1(av1_tmp, av1_root)
+    assert calls == ["3700"]  # only the edited one, from its stamp (no rehash of the others)
+    after = ds[ds.scenario_ids.index("3700")]
+    assert torch.allclose(after.origin, before.origin + torch.tensor([[0.5, 0.0]]))
+    assert_graph_equal(after, build_av1_scene(csv, av1_root / "map_files"))
+    assert av1(av1_tmp, av1_root) is not None and calls == ["3700"]  # then up to date
+
+
+def test_a_csv_replaced_by_one_of_the_same_size_is_rebuilt(av1_tmp: Path, av1_root: Path,
+                                                           monkeypatch) -> None:
+    av1(av1_tmp, av1_root)
+    csv = av1_tmp / "train" / "data" / "3700.csv"
+    st = csv.stat()
+    text = csv.read_text().replace("OTHERS", "OTHERZ", 1).replace("OTHERZ", "OTHERS", 1)
+    csv.write_text(text)  # same bytes, new mtime
+    os.utime(csv, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    calls = count_calls(monkeypatch)
+    av1(av1_tmp, av1_root)
+    assert calls == ["3700"]
+
+
+def test_an_edited_av2_map_json_is_rebuilt(av2_tmp: Path, monkeypatch) -> None:
+    ds = Argoverse2Dataset(av2_tmp, "train", log=False)
+    folder = Path(ds.raw_path(1))
+    map_json = next(folder.glob("log_map_archive_*.json"))
+    doc = json.loads(map_json.read_text())
+    first = next(iter(doc["lane_segments"].values()))
+    first["is_intersection"] = not first["is_intersection"]
+    map_json.write_text(json.dumps(doc))
+    calls = count_calls(monkeypatch)
+    Argoverse2Dataset(av2_tmp, "train", log=False)
+    assert calls == [folder.name]
+
+
+def test_pre_transforms_with_equal_reprs_get_their_own_folders(av1_tmp: Path, av1_root: Path) -> None:
+    from torch_geometric.transforms import ToUndirected
+
+    assert repr(ToUndirected(merge=True)) == repr(ToUndirected(merge=False))
+    merged = av1(av1_tmp, av1_root, subset=1, pre_transform=ToUndirected(merge=True))
+    split = av1(av1_tmp, av1_root, subset=1, pre_transform=ToUndirected(merge=False))
+    assert merged.processed_dir != split.processed_dir
+    assert ("lane", "rev_pre_1", "lane") in split[0].edge_types
+    assert ("lane", "rev_pre_1", "lane") not in merged[0].edge_types
+    again = av1(av1_tmp, av1_root, subset=1, pre_transform=ToUndirected(merge=False))
+    assert again.processed_dir == split.processed_dir
+
+
+class Scale:
+    """A pre_transform with the default ``object.__repr__`` (it holds an address)."""
+
+    def __init__(self, factor: float) -> None:
+        self.factor = factor
+
+    def __call__(self, data):
+        data["lane"].x = data["lane"].x * self.factor
+        return data
+
+
+def test_a_pre_transform_with_the_default_repr_is_keyed_by_its_settings(av1_tmp: Path,
+                                                                         av1_root: Path) -> None:
+    one = av1(av1_tmp, av1_root, subset=1, pre_transform=Scale(2.0))
+    two = av1(av1_tmp, av1_root, subset=1, pre_transform=Scale(2.0))  # another instance, address
+    three = av1(av1_tmp, av1_root, subset=1, pre_transform=Scale(3.0))
+    assert one.processed_dir == two.processed_dir != three.processed_dir
+
+
+def test_a_lambda_pre_transform_is_refused(av1_tmp: Path, av1_root: Path) -> None:
+    with pytest.raises(ValueError, match="pre_transform <function .*<lambda>.* cannot identify "
+                                         "its processed folder"):
+        av1(av1_tmp, av1_root, subset=1, pre_transform=lambda data: data)
+    assert not (av1_tmp / "processed").exists()
+
+
+# ---- processing faults and messages (issue 23 items 11, 12) ---------------------------------------
+
+
+def test_a_read_only_root_says_to_set_processed_root(av1_tmp: Path, av1_root: Path,
+                                                     monkeypatch) -> None:
+    import errno
+
+    mkdir = Path.mkdir
+
+    def read_only(self, *args, **kwargs):
+        if str(self).startswith(str(av1_tmp)):
+            raise OSError(errno.EROFS, "Read-only file system", str(self))
+        return mkdir(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "mkdir", read_only)
+    with pytest.raises(PermissionError, match=r"processed/train-\w+: cannot write the processed "
+                                              r"scenes there \(Read-only file system\): set "
+                                              r"processed_root"):
+        av1(av1_tmp, av1_root)
+
+
+def test_disk_full_names_the_path_and_the_bytes_needed(av1_tmp: Path, av1_root: Path,
+                                                       monkeypatch) -> None:
+    import errno
+
+    written = []
+    original = files.atomic_write_bytes
+
+    def full(path, data):
+        if str(path).endswith(".scene") and len(written) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        written.append(len(data))
+        return original(path, data)
+
+    monkeypatch.setattr(storage, "atomic_write_bytes", full)
+    with pytest.raises(OSError, match=r"no space left on the device of .*/processed/train-\w+/"
+                                      r"3828\.scene to write \d+ bytes; about \d+ more bytes for "
+                                      r"the 3 scenes left") as info:
+        av1(av1_tmp, av1_root)
+    assert info.value.errno == errno.ENOSPC
+    need = int(str(info.value).split("about ")[1].split(" ")[0])
+    assert need == pytest.approx(sum(written) / 2 * 3, rel=0.01)
+
+
+def test_force_reload_on_a_linked_processed_folder_is_refused(av1_tmp: Path, av1_root: Path,
+                                                              tmp_path: Path) -> None:
+    ds = av1(av1_tmp, av1_root)
+    folder = Path(ds.processed_dir)
+    target = tmp_path / "elsewhere"
+    folder.rename(target)
+    folder.symlink_to(target)
+    with pytest.raises(ValueError, match=f"^{folder} is a link to {target}: force_reload does not "
+                                         "delete through a link"):
+        av1(av1_tmp, av1_root, force_reload=True)
+    assert len(list(target.glob("*.scene"))) == 5
+    assert len(av1(av1_tmp, av1_root)) == 5  # without force_reload the link is used
+
+
+def test_a_rerun_says_how_many_inputs_were_skipped_earlier(av1_tmp: Path, av1_root: Path,
+                                                           capsys) -> None:
+    corrupt(av1_tmp)
+    corrupt(av1_tmp, "9998")
+    av1(av1_tmp, av1_root, log=True)
+    capsys.readouterr()
+    ds = av1(av1_tmp, av1_root, log=True)
+    err = capsys.readouterr().err
+    assert f"2 inputs skipped earlier ({Path(ds.processed_dir) / 'skipped.json'})" in err

@@ -27,12 +27,14 @@ what to download and the layout expected.
 """
 from __future__ import annotations
 
+import errno
 import functools
 import hashlib
 import json
 import logging
 import multiprocessing as mp
 import os
+import pickle
 import re
 import shutil
 import sys
@@ -50,10 +52,10 @@ from tqdm import tqdm
 from .av1 import load_city_map, map_file_city
 from .errors import ScenarioError
 from .scene import (AV1_AGENT_TYPES, AV1_LANE_FEATURES, AV2_AGENT_TYPES, AV2_LANE_FEATURES,
-                    ScenarioGraph, build_av1_scene, build_av2_scene)
+                    ScenarioGraph, SceneLimits, build_av1_scene, build_av2_scene)
 from proin_pyg.files import atomic_write_bytes, remove_stale_temporaries
 
-from .storage import SUFFIX, CorruptSceneError, load_scene, save_scene
+from .storage import SUFFIX, CorruptSceneError, encode_scene, load_scene, save_scene
 from .transforms import transform_fresh
 
 log = logging.getLogger(__name__)
@@ -61,6 +63,77 @@ log = logging.getLogger(__name__)
 STORAGE_VERSION = 2  # .scene format 2: length + checksum in the header
 SKIPPED_FILE = "skipped.json"
 ARGS_FILE = "args.json"
+#: {scenario name: [input stamp, agents, lane nodes, stored edges, largest relation's edges]}:
+#: each scene's input as it was when the scene was built, and the scene's sizes.
+INPUTS_FILE = "inputs.json"
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask, else ``os.cpu_count()``; at least 1)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def capped_workers(requested: int) -> int:
+    """``requested`` worker processes, at most :func:`usable_cpus` (a config's value is a cap:
+    more processes than CPUs only add memory and PyTorch's warning)."""
+    return min(int(requested), usable_cpus()) if requested > 0 else 0
+
+
+def input_stamp(raw: str) -> list:
+    """What identifies the state of a raw input without reading it: [size, mtime_ns] of a file
+    (AV1 CSV), or [[name, size, mtime_ns], ...] of the files in a scenario folder (AV2 parquet and
+    map JSON); None when it is missing. A scene is rebuilt when its input's stamp changes."""
+    try:
+        if not os.path.isdir(raw):
+            st = os.stat(raw)
+            return [st.st_size, st.st_mtime_ns]
+        with os.scandir(raw) as entries:
+            found = [(e.name, e.stat()) for e in entries if e.is_file()]
+    except OSError:
+        return None  # type: ignore[return-value]
+    return [[name, st.st_size, st.st_mtime_ns] for name, st in sorted(found)]
+
+
+def scene_sizes(data: ScenarioGraph) -> list:
+    """[agents, lane nodes, stored edges, largest relation's edges] of a processed scene."""
+    counts = [int(data[et].edge_index.shape[1]) for et in data.edge_types
+              if "edge_index" in data[et]]
+    agents = data["agent"].num_nodes if "agent" in data.node_types else 0
+    lanes = data["lane"].num_nodes if "lane" in data.node_types else 0
+    return [int(agents or 0), int(lanes or 0), sum(counts), max(counts, default=0)]
+
+
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+
+def transform_key(transform: Callable | None) -> str | None:
+    """What identifies a ``pre_transform`` in the processed folder's hash.
+
+    Its ``repr`` alone is not enough: the default one holds a memory address (a new folder every
+    run), and two instances with other settings may share one (PyG's ``ToUndirected(merge=True)``
+    and ``merge=False``). So the key is the repr without addresses plus the SHA-1 of the pickled
+    transform (class path and settings). A transform that cannot be pickled is keyed by its repr
+    when that holds no address, and refused otherwise (a lambda or a local function).
+
+    Raises:
+        ValueError: naming the transform, when it cannot be keyed.
+    """
+    if transform is None:
+        return None
+    text = repr(transform)
+    try:
+        state = pickle.dumps(transform, protocol=4)
+    except Exception as exc:  # lambdas, local functions, open files, locks ...
+        if _ADDRESS.search(text) or "<lambda>" in text or "<locals>" in text:
+            raise ValueError(
+                f"pre_transform {text} cannot identify its processed folder: its repr does not "
+                f"state its settings and it cannot be pickled ({type(exc).__name__}: {exc}); use "
+                "a module-level function or a picklable transform class") from None
+        return text
+    return f"{_ADDRESS.sub('', text)} #{hashlib.sha1(state).hexdigest()[:16]}"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -73,25 +146,37 @@ def _init_worker() -> None:
 
 
 def _process_one(task: tuple[Callable[..., ScenarioGraph], str, str, dict[str, Any],
-                             Callable | None]) -> tuple[str, str | None, int, float, tuple | None]:
+                             Callable | None]) -> tuple[str, str | None, int, float, tuple | None,
+                                                        list | None]:
     """Build, pre-transform and save one scenario.
 
     Returns:
         (raw path, problem or None when processed, bytes written, seconds, the fault of a skip:
-        (kind ``"input"`` / ``"map"``, the file at fault) or None).
+        (kind ``"input"`` / ``"map"`` / ``"limit"``, the file at fault) or None, the scene's
+        :data:`INPUTS_FILE` record or None).
+
+    Raises:
+        OSError: ``ENOSPC`` naming the scene file and its size when the disk is full.
     """
     build, raw, out, kwargs, pre_transform = task
     start = time.perf_counter()
+    stamp = input_stamp(raw)  # before reading: an edit during the build is seen at the next open
     try:
         data = build(raw, **kwargs)
     except ScenarioError as exc:
-        return raw, _problem(raw, exc), 0, time.perf_counter() - start, (exc.kind, exc.path)
+        return raw, _problem(raw, exc), 0, time.perf_counter() - start, (exc.kind, exc.path), None
     except Exception as exc:  # a bug, not a bad input: fail, naming the file
         raise RuntimeError(f"{raw}: processing failed: {type(exc).__name__}: {exc}") from exc
     if pre_transform is not None:
         data = pre_transform(data)
-    nbytes = save_scene(data, out)
-    return raw, None, nbytes, time.perf_counter() - start, None
+    try:
+        nbytes = save_scene(data, out)
+    except OSError as exc:
+        if exc.errno != errno.ENOSPC:
+            raise
+        raise OSError(errno.ENOSPC, f"no space left on the device of {out} to write "
+                                    f"{len(encode_scene(data))} bytes") from None
+    return raw, None, nbytes, time.perf_counter() - start, None, [stamp, *scene_sizes(data)]
 
 
 def _stamp(path: str) -> list[int] | None:
@@ -184,6 +269,14 @@ class ScenarioDataset(Dataset):
         log: print progress and the skipped summary.
         processed_root: folder for the processed files (default ``root/processed``); nothing is
             then written under ``root``.
+        max_agents / max_lane_nodes / max_relation_edges: size caps of one scene
+            (:class:`~proin_pyg.data.scene.SceneLimits`, defaults far above the real scenes'); a
+            scene beyond one is a counted skip. Not part of the folder's hash: a change applies to
+            the processed scenes from their recorded sizes, and retries the skips it concerns.
+
+    A processed scene whose raw input's size or mtime changed since it was built (the CSV, or a
+    file of the AV2 scenario folder: parquet, map JSON) is rebuilt when the dataset is opened; the
+    stamps are kept in :data:`INPUTS_FILE`.
     """
 
     agent_types: ClassVar[list[str]] = []
@@ -198,8 +291,12 @@ class ScenarioDataset(Dataset):
                  pre_transform: Callable | None = None, dilations: Sequence[int] | None = None,
                  crop: float = 100.0, num_workers: int = 0, subset: int | None = None,
                  strict: bool = False, force_reload: bool = False, log: bool = True,
-                 processed_root: str | os.PathLike | None = None) -> None:
+                 processed_root: str | os.PathLike | None = None,
+                 max_agents: int = SceneLimits.max_agents,
+                 max_lane_nodes: int = SceneLimits.max_lane_nodes,
+                 max_relation_edges: int = SceneLimits.max_relation_edges) -> None:
         self.split = str(split)
+        self.limits = SceneLimits(int(max_agents), int(max_lane_nodes), int(max_relation_edges))
         self.processed_root = None if processed_root is None else os.path.abspath(processed_root)
         self.dilations = tuple(int(d) for d in (dilations or self.default_dilations))
         self.crop = float(crop)
@@ -213,6 +310,8 @@ class ScenarioDataset(Dataset):
         #: Filled by a run that processed something: processed, skipped, bytes, wall_s, and
         #: task_s (per-scene seconds: build + pre_transform + save, including map loading).
         self.processing_stats: dict[str, Any] = {}
+        #: {name: [input stamp, agents, lane nodes, stored edges, largest relation]} (INPUTS_FILE)
+        self.records: dict[str, list] = {}
         root = os.fspath(root)
         self._check_layout(Path(root))
         super().__init__(root, transform, pre_transform, None, log=log, force_reload=force_reload)
@@ -235,6 +334,11 @@ class ScenarioDataset(Dataset):
     def _builder(self) -> tuple[Callable[..., ScenarioGraph], dict[str, Any]]:
         """(scene builder, its keyword arguments besides the raw path)."""
         raise NotImplementedError
+
+    def _build_args(self) -> tuple[Callable[..., ScenarioGraph], dict[str, Any]]:
+        """:meth:`_builder` with this dataset's size caps."""
+        build, kwargs = self._builder()
+        return build, {**kwargs, "limits": self.limits}
 
     def _bad_ids(self) -> dict[str, str]:
         """{raw input: problem} of inputs whose name cannot be a scenario id, found from the split
@@ -284,7 +388,7 @@ class ScenarioDataset(Dataset):
         """Process scene ``idx`` again after its file was found corrupt; errors name both files."""
         raw = self.raw_path(idx)
         log.warning("%s; rebuilding it from %s", err, raw)
-        build, kwargs = self._builder()
+        build, kwargs = self._build_args()
         _, problem, *_ = _process_one((build, raw, str(err.path), kwargs, self.pre_transform))
         if problem is not None:
             raise RuntimeError(f"{err}; rebuilding it from {raw} failed: {problem}") from err
@@ -327,19 +431,44 @@ class ScenarioDataset(Dataset):
         return {"dataset": type(self).__name__, "storage": STORAGE_VERSION,
                 "dilations": list(self.dilations), "crop": self.crop, "num_hist": self.num_hist,
                 "num_future": self.num_future,
-                "pre_transform": None if self.pre_transform is None else repr(self.pre_transform),
+                "pre_transform": transform_key(self.pre_transform),
                 **({"root": os.path.abspath(self.root)} if self.processed_root else {})}
 
     def config_hash(self) -> str:
         text = json.dumps(self.config(), sort_keys=True)
         return hashlib.sha1(text.encode()).hexdigest()[:10]
 
-    def _prepare(self) -> None:
-        """Process every raw input without a processed file (resumably, atomically)."""
+    def _open_folder(self) -> Path:
+        """The processed folder, emptied first with ``force_reload`` and created when missing.
+
+        Raises:
+            ValueError: ``force_reload`` on a folder that is a link (never deleted through).
+            PermissionError: the folder cannot be created or written (says to set processed_root).
+        """
         out_dir = Path(self.processed_dir)
+        if self.force_reload and out_dir.is_symlink():
+            raise ValueError(f"{out_dir} is a link to {os.readlink(out_dir)}: force_reload does not "
+                             "delete through a link; remove the link (or empty the folder it "
+                             "points to) and rerun")
         if self.force_reload and out_dir.exists():
             shutil.rmtree(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            writable = os.access(out_dir, os.W_OK)
+            problem = "" if writable else "not writable"
+        except OSError as exc:
+            problem = exc.strerror or str(exc)
+        if problem:
+            where = ("set processed_root (data module: --data.init_args.processed_root) to a "
+                     "writable folder" if self.processed_root is None
+                     else "choose a writable processed_root")
+            raise PermissionError(f"{out_dir}: cannot write the processed scenes there ({problem}): "
+                                  f"{where}")
+        return out_dir
+
+    def _prepare(self) -> None:
+        """Process every raw input without an up-to-date processed file (resumably, atomically)."""
+        out_dir = self._open_folder()
         remove_stale_temporaries(out_dir)  # left by a killed run; never a running process's
         self._skips_changed = False
         self.skipped = self._read_skipped()
@@ -359,23 +488,86 @@ class ScenarioDataset(Dataset):
         self.skip_causes.update({self._name(raw): {"kind": "name", "file": raw, "stamp": None}
                                  for raw in bad_ids})
         existing = {p.name for p in out_dir.iterdir()}
+        records_changed = self._check_records(out_dir, existing, new_skipped)
         todo = [raw for raw in self._raw if self._name(raw) + SUFFIX not in existing
                 and self._name(raw) not in self.skipped]
         if todo:
             if not (out_dir / ARGS_FILE).exists():
                 atomic_write_bytes(out_dir / ARGS_FILE, json.dumps(self.config(), indent=1).encode())
-            new_skipped.update(self._run(todo, out_dir))
-        elif not (new_skipped or self._skips_changed):
-            return
+            try:
+                new_skipped.update(self._run(todo, out_dir))
+            finally:
+                self._write_records()
+        elif records_changed:
+            self._write_records()
         if new_skipped or self.strict or self._skips_changed:
             self.skipped.update(new_skipped)
             self._write_skipped()
         if new_skipped:
             self._report(new_skipped, len(todo) + len(bad_ids))
+        elif self.skipped:
+            self._say(f"{type(self).__name__}[{self.split}]: {len(self.skipped)} inputs skipped "
+                      f"earlier ({Path(self.processed_dir) / SKIPPED_FILE})", warn=False)
+
+    def _check_records(self, out_dir: Path, existing: set[str], new_skipped: dict[str, str]) -> bool:
+        """Compare the processed scenes with :data:`INPUTS_FILE`: a scene whose input changed since
+        it was built is deleted from ``existing`` (so rebuilt), one beyond the current size caps
+        becomes a skip (into ``new_skipped``), one without a record (built by an older version, or
+        by a run killed before writing the records) gets its input's current stamp. Returns
+        whether the records changed."""
+        self.records = self._read_records()
+        changed: list[str] = []
+        adopted = 0
+        for raw in self._raw:
+            name = self._name(raw)
+            if name + SUFFIX not in existing or name in self.skipped:
+                continue
+            record = self.records.get(name)
+            if record is None:
+                self.records[name] = [input_stamp(raw)]
+                adopted += 1
+            elif record[0] != input_stamp(raw):
+                changed.append(raw)
+                existing.discard(name + SUFFIX)
+                (out_dir / (name + SUFFIX)).unlink(missing_ok=True)
+                del self.records[name]
+            elif len(record) == 5:
+                problem = self.limits.problem(agents=record[1], lane_nodes=record[2],
+                                              edges={"its largest relation": record[4]})
+                if problem is not None:
+                    new_skipped[name] = problem
+                    self.skip_causes[name] = {"kind": "limit", "file": raw, "stamp": _stamp(raw),
+                                              "limits": self.limits.as_dict()}
+        if changed:
+            self._say(f"{type(self).__name__}[{self.split}]: {len(changed)} scenes whose input "
+                      f"changed since they were processed are rebuilt (first: {changed[0]})")
+        return bool(changed or adopted)
+
+    def _read_records(self) -> dict[str, list]:
+        path = Path(self.processed_dir) / INPUTS_FILE
+        try:
+            doc = json.loads(path.read_text())
+        except FileNotFoundError:
+            return {}
+        except (OSError, ValueError) as exc:
+            log.warning("%s: unreadable (%s); the processed scenes get their inputs' stamps anew",
+                        path, exc)
+            return {}
+        return doc.get("scenes", {}) if isinstance(doc, dict) else {}
+
+    def _write_records(self) -> None:
+        """Write :data:`INPUTS_FILE`, merged with the records another process may have written
+        since this one read them (a record lost in a race only means that scene gets its input's
+        stamp at the next open)."""
+        names = {self._name(raw) for raw in self._raw}
+        merged = {k: v for k, v in self._read_records().items() if k not in names}
+        merged.update(self.records)
+        atomic_write_bytes(Path(self.processed_dir) / INPUTS_FILE,
+                           json.dumps({"version": 1, "scenes": merged}, separators=(",", ":")).encode())
 
     def _run(self, todo: list[str], out_dir: Path) -> dict[str, str]:
         """Process ``todo``; returns {scenario name: problem} of the skipped ones."""
-        build, kwargs = self._builder()
+        build, kwargs = self._build_args()
         tasks = [(build, raw, str(out_dir / (self._name(raw) + SUFFIX)), kwargs, self.pre_transform)
                  for raw in todo]
         skipped: dict[str, str] = {}
@@ -385,11 +577,12 @@ class ScenarioDataset(Dataset):
         bar = tqdm(total=len(tasks), desc=f"Processing {type(self).__name__}[{self.split}]",
                    unit="scene", disable=not self.log, file=sys.stderr)
         try:
-            for raw, problem, size, seconds, fault in self._results(tasks):
+            for raw, problem, size, seconds, fault, record in self._results(tasks):
                 bar.update()
                 task_s.append(seconds)
                 nbytes += size
                 if problem is None:
+                    self.records[self._name(raw)] = record
                     continue
                 if self.strict:
                     raise ScenarioError(raw, problem)
@@ -397,6 +590,17 @@ class ScenarioDataset(Dataset):
                 kind, file = fault
                 self.skip_causes[self._name(raw)] = {"kind": kind, "file": file, "stamp": _stamp(file),
                                                      "input": raw, "input_stamp": _stamp(raw)}
+                if kind == "limit":
+                    self.skip_causes[self._name(raw)]["limits"] = self.limits.as_dict()
+        except OSError as exc:
+            if exc.errno != errno.ENOSPC:
+                raise
+            done = len(task_s) - len(skipped)
+            left = len(tasks) - len(task_s)
+            mean = nbytes / done if done else 0
+            need = f"; about {int(mean * left)} more bytes for the {left} scenes left" if mean else ""
+            raise OSError(errno.ENOSPC, f"{exc.strerror}{need}: free space there or set "
+                                        "processed_root to another disk") from None
         finally:
             bar.close()
         self.processing_stats = {"processed": len(task_s) - len(skipped), "skipped": len(skipped),
@@ -406,11 +610,12 @@ class ScenarioDataset(Dataset):
 
     def _results(self, tasks: list[tuple]) -> Any:
         """Iterator over :func:`_process_one` results, in a pool when ``num_workers`` > 0."""
-        if self.num_workers <= 0 or len(tasks) == 1:
+        workers = capped_workers(self.num_workers)
+        if workers <= 0 or len(tasks) == 1:
             return map(_process_one, tasks)
-        if _START_METHOD == "fork" and len(tasks) >= 8 * self.num_workers:
+        if _START_METHOD == "fork" and len(tasks) >= 8 * workers:
             self._warm_caches()  # parsed once here, inherited by every forked worker
-        return _pool_map(tasks, self.num_workers)
+        return _pool_map(tasks, workers)
 
     def _warm_caches(self) -> None:
         """Load shared per-process inputs (AV1 city maps) before forking workers."""
@@ -425,6 +630,8 @@ class ScenarioDataset(Dataset):
         doc = json.loads(path.read_text())
         causes = doc.get("causes", {})
         def holds(cause: dict[str, Any]) -> bool:
+            if cause["kind"] == "limit" and cause.get("limits") != self.limits.as_dict():
+                return False  # other caps: tried again
             return cause["kind"] == "name" or (
                 _stamp(cause["file"]) == cause["stamp"]
                 and ("input" not in cause or _stamp(cause["input"]) == cause["input_stamp"]))
@@ -451,9 +658,12 @@ class ScenarioDataset(Dataset):
         lines = [f"{type(self).__name__}[{self.split}]: skipped {len(skipped)} of {total} inputs "
                  f"(listed in {Path(self.processed_dir) / SKIPPED_FILE}):"]
         lines += [f"  {n:6d}  {reason}" for reason, n in counts.most_common()]
-        text = "\n".join(lines)
+        self._say("\n".join(lines))
+
+    def _say(self, text: str, warn: bool = True) -> None:
+        """Log ``text`` (a warning, else info) and print it to stderr when ``log``."""
         if log.hasHandlers():  # otherwise logging's last-resort handler would print it twice
-            log.warning(text)
+            log.log(logging.WARNING if warn else logging.INFO, text)
         if self.log:
             print(text, file=sys.stderr)
 
@@ -585,10 +795,14 @@ class Argoverse1Dataset(ScenarioDataset):
                  transform: Callable | None = None, pre_transform: Callable | None = None,
                  dilations: Sequence[int] | None = None, crop: float = 100.0, num_workers: int = 0,
                  subset: int | None = None, strict: bool = False, force_reload: bool = False,
-                 log: bool = True, processed_root: str | os.PathLike | None = None) -> None:
+                 log: bool = True, processed_root: str | os.PathLike | None = None,
+                 max_agents: int = SceneLimits.max_agents,
+                 max_lane_nodes: int = SceneLimits.max_lane_nodes,
+                 max_relation_edges: int = SceneLimits.max_relation_edges) -> None:
         self.map_dir = os.fspath(map_dir) if map_dir is not None else os.path.join(root, "map_files")
         super().__init__(root, split, transform, pre_transform, dilations, crop, num_workers,
-                         subset, strict, force_reload, log, processed_root)
+                         subset, strict, force_reload, log, processed_root, max_agents,
+                         max_lane_nodes, max_relation_edges)
 
     @property
     def raw_dir(self) -> str:

@@ -41,6 +41,13 @@ class MapError(ScenarioError):
     kind = "map"
 
 
+class LimitError(ScenarioError):
+    """A scene beyond a size cap (:class:`~proin_pyg.data.scene.SceneLimits`); retried when the
+    caps change."""
+
+    kind = "limit"
+
+
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 

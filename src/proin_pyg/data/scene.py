@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol, Sequence, Union
 
@@ -23,7 +24,7 @@ from torch_geometric.data import HeteroData
 from proin_pyg.files import plain_name
 
 from . import av1, av2
-from .errors import ScenarioError
+from .errors import LimitError, ScenarioError
 from .lanegraph import build_lane_graph, lane_map_from_lanes
 from .types import Lane, LaneMap, Tracks, gather_ranges
 
@@ -68,6 +69,58 @@ class ScenarioGraph(HeteroData):
         if len(types) == 1:
             return nodes[types[0]].num_nodes
         return torch.tensor([[nodes[t].num_nodes] for t in types])
+
+
+@dataclass(frozen=True)
+class SceneLimits:
+    """Caps on one scene's size, so that no scene needs unbounded memory (issue 23 item 8).
+
+    A scene beyond a cap is a counted skip (:class:`~proin_pyg.data.errors.LimitError`) naming
+    the file and the count, found before the edge sets that grow with it are built: the agents
+    (kept in the crop) and their ``agents²`` bound on the (agent, to, agent) edges the
+    :class:`~proin_pyg.data.InteractionGraph` transform builds, the lane nodes before the lane
+    graph, then the edges of each lane relation. The defaults lie far above the largest scenes
+    measured (``docs/schema.md``): 58 agents, 2,223 lane nodes and 2,287 edges in one lane
+    relation over the 3,300 CSVs of argoverse1-3k (49 agents, 981 lane nodes, 1,027 edges over
+    the 23 AV2 samples); with ``InteractionGraph()`` the largest relation had 9,347 edges
+    ((lane, to, agent); at most ``agents × lane nodes``).
+
+    Args:
+        max_agents: agents kept in the crop (default 1,000).
+        max_lane_nodes: lane nodes (centerline segments) in the crop (default 50,000).
+        max_relation_edges: edges of one relation, and the ``agents²`` bound of (agent, to,
+            agent) (default 1,000,000).
+    """
+
+    max_agents: int = 1_000
+    max_lane_nodes: int = 50_000
+    max_relation_edges: int = 1_000_000
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+    def problem(self, agents: int | None = None, lane_nodes: int | None = None,
+                edges: dict[str, int] | None = None) -> str | None:
+        """Why a scene of these sizes is beyond a cap (None when it is not); ``edges``: {what
+        (e.g. ``"relation (lane, pre_1, lane)"``): edge count}."""
+        if agents is not None and agents > self.max_agents:
+            return f"{agents} agents, above the cap max_agents={self.max_agents}"
+        if agents is not None and agents * agents > self.max_relation_edges:
+            return (f"{agents} agents give up to {agents * agents} (agent, to, agent) edges, above "
+                    f"the cap max_relation_edges={self.max_relation_edges}")
+        if lane_nodes is not None and lane_nodes > self.max_lane_nodes:
+            return f"{lane_nodes} lane nodes, above the cap max_lane_nodes={self.max_lane_nodes}"
+        for name, count in (edges or {}).items():
+            if count > self.max_relation_edges:
+                return (f"{count} edges in {name}, above the cap "
+                        f"max_relation_edges={self.max_relation_edges}")
+        return None
+
+    def check(self, source: str | os.PathLike[str], **sizes: object) -> None:
+        """Raise :class:`LimitError` naming ``source`` when :meth:`problem` finds one."""
+        problem = self.problem(**sizes)  # type: ignore[arg-type]
+        if problem is not None:
+            raise LimitError(source, problem)
 
 
 class LaneQuery(Protocol):
@@ -214,7 +267,8 @@ def _lane_arrays(lanes: LaneMap, names: Sequence[str], dilations: Sequence[int],
 # ----------------------------------------------------------------------------------------------
 def build_scene(tracks: Tracks, lanes_or_map_query: LaneSource, *, num_hist: int, num_future: int,
                 crop: float = 100.0, dilations: Sequence[int] = (1, 2, 4),
-                lane_feature_names: Sequence[str], agent_types: Sequence[str]) -> ScenarioGraph:
+                lane_feature_names: Sequence[str], agent_types: Sequence[str],
+                limits: SceneLimits | None = None) -> ScenarioGraph:
     """Build the scene graph of docs/schema.md.
 
     Args:
@@ -226,8 +280,10 @@ def build_scene(tracks: Tracks, lanes_or_map_query: LaneSource, *, num_hist: int
         crop: half side of the square (scene frame) that keeps agents (at T) and lanes (any point).
         dilations: the ``pre_d`` / ``suc_d`` hops to build.
         lane_feature_names / agent_types: attribute columns and the agent type vocabulary.
+        limits: size caps (None: :class:`SceneLimits` defaults).
     Raises:
-        ScenarioError: bad tracks or lanes, or no lane inside the crop box.
+        ScenarioError: bad tracks or lanes, or no lane inside the crop box; ``LimitError`` (a
+            ScenarioError) for a scene beyond a cap of ``limits``.
     """
     src = tracks.source
     _check_tracks(tracks, num_hist, num_future)
@@ -236,10 +292,15 @@ def build_scene(tracks: Tracks, lanes_or_map_query: LaneSource, *, num_hist: int
         agents = _agents(tracks, origin, inv, num_hist, num_future, crop, list(agent_types))
     if not (np.isfinite(agents["x"]).all() and np.isfinite(agents["y"]).all()):
         raise ScenarioError(src, "agent displacements or futures overflow float32 in the scene frame")
+    limits = limits or SceneLimits()
+    limits.check(src, agents=len(agents["track_id"]))
     lanes = _crop_lanes(lanes_or_map_query, origin, inv, rot, crop, lane_feature_names, src)
     if lanes.num_lanes == 0:
         raise ScenarioError(src, f"no lane within the +-{crop} m box around the focal agent")
+    limits.check(src, lane_nodes=int(lanes.offsets[-1] - lanes.offsets[0]) - lanes.num_lanes)
     lane, edges = _lane_arrays(lanes, lane_feature_names, dilations, lanes.source or src)
+    limits.check(src, edges={f"relation (lane, {name}, lane)": int(index.shape[1])
+                             for name, index in edges.items()})
 
     data = ScenarioGraph()
     data.scenario_id = tracks.scenario_id
