@@ -405,3 +405,88 @@ def test_av1_timestamp_jitter_of_the_real_data_is_accepted(pit_root: Path) -> No
     edit_csv(path, lambda frame: _regrid(frame, lambda i, t0: t0 + times[i]))
     ds = av1_dataset(pit_root)
     assert ds.scenario_ids == ["3700", "3861"] and not ds.skipped
+
+
+# ---- scene size caps (issue 23 item 8) ------------------------------------------------------------
+
+
+def _sizes(pit_root: Path) -> dict[str, tuple[int, int]]:
+    """(agents, lane nodes) of each PIT scene, built independently of the dataset."""
+    out = {}
+    for name in PIT:
+        data = build_av1_scene(pit_root / "train" / "data" / f"{name}.csv", pit_root / "map_files")
+        out[name] = (data["agent"].num_nodes, data["lane"].num_nodes)
+    return out
+
+
+def test_a_scene_beyond_the_agent_cap_is_a_skip_before_its_lane_graph(pit_root: Path,
+                                                                      monkeypatch) -> None:
+    import proin_pyg.data.scene as scene
+
+    sizes = _sizes(pit_root)
+    small, big = sorted(PIT, key=lambda n: sizes[n][0])
+    assert sizes[small][0] < sizes[big][0]
+    built = []
+    original = scene.build_lane_graph
+    monkeypatch.setattr(scene, "build_lane_graph", lambda *a, **k: built.append(1) or original(*a, **k))
+    ds = av1_dataset(pit_root, max_agents=sizes[small][0])
+    assert ds.scenario_ids == [small] and len(built) == 1  # the big one's lane graph never built
+    assert skipped_problem(ds, big) == (f"{sizes[big][0]} agents, above the cap "
+                                        f"max_agents={sizes[small][0]}")
+    report = json.loads((Path(ds.processed_dir) / "skipped.json").read_text())
+    assert report["causes"][big]["kind"] == "limit"
+    assert report["causes"][big]["file"] == str(pit_root / "train" / "data" / f"{big}.csv")
+    with pytest.raises(ScenarioError, match=f"{big}.csv: {sizes[big][0]} agents, above the cap"):
+        av1_dataset(pit_root, max_agents=sizes[small][0], strict=True)
+    assert av1_dataset(pit_root).scenario_ids == PIT  # default caps: the skip is retried
+
+
+def test_a_csv_with_thousands_of_agents_is_a_skip_with_the_default_caps(pit_root: Path) -> None:
+    """Issue 23 item 8: 10,000 agents would need 97.6 M agent->agent edges."""
+    path = pit_root / "train" / "data" / "3700.csv"
+
+    def crowd(frame: pd.DataFrame) -> pd.DataFrame:
+        last = sorted(frame.TIMESTAMP.unique())[19]
+        focal = frame[(frame.OBJECT_TYPE == "AGENT") & (frame.TIMESTAMP == last)].iloc[0]
+        rng = np.random.default_rng(0)
+        extra = pd.DataFrame({"TIMESTAMP": last, "TRACK_ID": [f"crowd-{i}" for i in range(2500)],
+                              "OBJECT_TYPE": "OTHERS", "X": focal.X + rng.uniform(-50, 50, 2500),
+                              "Y": focal.Y + rng.uniform(-50, 50, 2500), "CITY_NAME": focal.CITY_NAME})
+        return pd.concat([frame, extra], ignore_index=True)
+
+    frame = crowd(pd.read_csv(path, dtype=CSV_DTYPES))
+    frame.to_csv(path, index=False, float_format="%.17g")
+    ds = av1_dataset(pit_root)
+    assert ds.scenario_ids == ["3861"]
+    problem = skipped_problem(ds, "3700")
+    assert problem.endswith(" agents, above the cap max_agents=1000")
+    at_t = frame[frame.TIMESTAMP == frame.TIMESTAMP.iloc[-1]].TRACK_ID.nunique()
+    assert 2501 <= int(problem.split()[0]) <= at_t  # the crowd and the focal, kept at T
+
+
+def test_caps_on_lane_nodes_and_relation_edges(pit_root: Path) -> None:
+    sizes = _sizes(pit_root)
+    small, big = sorted(PIT, key=lambda n: sizes[n][1])
+    ds = av1_dataset(pit_root, max_lane_nodes=sizes[small][1])
+    assert ds.scenario_ids == [small]
+    assert skipped_problem(ds, big) == (f"{sizes[big][1]} lane nodes, above the cap "
+                                        f"max_lane_nodes={sizes[small][1]}")
+    ds = av1_dataset(pit_root, max_relation_edges=400)
+    assert ds.scenario_ids == []
+    assert all(" edges in relation (lane, " in p and "max_relation_edges=400" in p
+               for p in ds.skipped.values())
+
+
+def test_lowered_caps_apply_to_processed_scenes_without_rebuilding(pit_root: Path,
+                                                                   monkeypatch) -> None:
+    import proin_pyg.data.datasets as datasets_mod
+
+    sizes = _sizes(pit_root)
+    small, big = sorted(PIT, key=lambda n: sizes[n][0])
+    av1_dataset(pit_root)
+    calls = []
+    monkeypatch.setattr(datasets_mod, "_process_one", lambda task: calls.append(task) or None)
+    ds = av1_dataset(pit_root, max_agents=sizes[small][0])
+    assert ds.scenario_ids == [small] and calls == []  # from the recorded sizes
+    assert skipped_problem(ds, big).startswith(f"{sizes[big][0]} agents, above the cap")
+    assert av1_dataset(pit_root).scenario_ids == PIT and calls == []

@@ -63,8 +63,8 @@ log = logging.getLogger(__name__)
 STORAGE_VERSION = 2  # .scene format 2: length + checksum in the header
 SKIPPED_FILE = "skipped.json"
 ARGS_FILE = "args.json"
-#: {scenario name: [input stamp, agents, lane nodes, stored edges, largest relation's edges]}:
-#: each scene's input as it was when the scene was built, and the scene's sizes.
+#: {scenario name: [input stamp, agents, lane nodes, stored edges, largest relation's edges, its
+#: name]}: each scene's input as it was when the scene was built, and the scene's sizes.
 INPUTS_FILE = "inputs.json"
 
 
@@ -98,12 +98,13 @@ def input_stamp(raw: str) -> list:
 
 
 def scene_sizes(data: ScenarioGraph) -> list:
-    """[agents, lane nodes, stored edges, largest relation's edges] of a processed scene."""
-    counts = [int(data[et].edge_index.shape[1]) for et in data.edge_types
-              if "edge_index" in data[et]]
+    """[agents, lane nodes, stored edges, largest relation's edges, its name] of a scene."""
+    counts = {f"relation ({', '.join(et)})": int(data[et].edge_index.shape[1])
+              for et in data.edge_types if "edge_index" in data[et]}
+    largest = max(counts, key=counts.get, default="")
     agents = data["agent"].num_nodes if "agent" in data.node_types else 0
     lanes = data["lane"].num_nodes if "lane" in data.node_types else 0
-    return [int(agents or 0), int(lanes or 0), sum(counts), max(counts, default=0)]
+    return [int(agents or 0), int(lanes or 0), sum(counts.values()), counts.get(largest, 0), largest]
 
 
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
@@ -488,7 +489,7 @@ class ScenarioDataset(Dataset):
         self.skip_causes.update({self._name(raw): {"kind": "name", "file": raw, "stamp": None}
                                  for raw in bad_ids})
         existing = {p.name for p in out_dir.iterdir()}
-        records_changed = self._check_records(out_dir, existing, new_skipped)
+        records_changed, capped = self._check_records(out_dir, existing, new_skipped)
         todo = [raw for raw in self._raw if self._name(raw) + SUFFIX not in existing
                 and self._name(raw) not in self.skipped]
         if todo:
@@ -504,20 +505,21 @@ class ScenarioDataset(Dataset):
             self.skipped.update(new_skipped)
             self._write_skipped()
         if new_skipped:
-            self._report(new_skipped, len(todo) + len(bad_ids))
+            self._report(new_skipped, len(todo) + len(bad_ids) + capped)
         elif self.skipped:
             self._say(f"{type(self).__name__}[{self.split}]: {len(self.skipped)} inputs skipped "
                       f"earlier ({Path(self.processed_dir) / SKIPPED_FILE})", warn=False)
 
-    def _check_records(self, out_dir: Path, existing: set[str], new_skipped: dict[str, str]) -> bool:
+    def _check_records(self, out_dir: Path, existing: set[str], new_skipped: dict[str, str]
+                       ) -> tuple[bool, int]:
         """Compare the processed scenes with :data:`INPUTS_FILE`: a scene whose input changed since
         it was built is deleted from ``existing`` (so rebuilt), one beyond the current size caps
         becomes a skip (into ``new_skipped``), one without a record (built by an older version, or
         by a run killed before writing the records) gets its input's current stamp. Returns
-        whether the records changed."""
+        (whether the records changed, how many scenes the caps skipped)."""
         self.records = self._read_records()
         changed: list[str] = []
-        adopted = 0
+        adopted = capped = 0
         for raw in self._raw:
             name = self._name(raw)
             if name + SUFFIX not in existing or name in self.skipped:
@@ -531,17 +533,18 @@ class ScenarioDataset(Dataset):
                 existing.discard(name + SUFFIX)
                 (out_dir / (name + SUFFIX)).unlink(missing_ok=True)
                 del self.records[name]
-            elif len(record) == 5:
+            elif len(record) == 6:
                 problem = self.limits.problem(agents=record[1], lane_nodes=record[2],
-                                              edges={"its largest relation": record[4]})
+                                              edges={record[5]: record[4]})
                 if problem is not None:
                     new_skipped[name] = problem
+                    capped += 1
                     self.skip_causes[name] = {"kind": "limit", "file": raw, "stamp": _stamp(raw),
                                               "limits": self.limits.as_dict()}
         if changed:
             self._say(f"{type(self).__name__}[{self.split}]: {len(changed)} scenes whose input "
                       f"changed since they were processed are rebuilt (first: {changed[0]})")
-        return bool(changed or adopted)
+        return bool(changed or adopted), capped
 
     def _read_records(self) -> dict[str, list]:
         path = Path(self.processed_dir) / INPUTS_FILE
