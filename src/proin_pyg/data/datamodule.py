@@ -29,7 +29,9 @@ from torch_geometric.transforms import BaseTransform, Compose
 
 from ..memory import release_free_heap
 from .collate import collate_scenes
-from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
+from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset, capped_workers
+from .sampler import BudgetBatchSampler
+from .scene import SceneLimits
 from .transforms import AddModeNodes, InteractionGraph, RandomFlip, RandomHistoryMask
 
 
@@ -143,13 +145,15 @@ class ScenarioDataModule(L.LightningDataModule):
         root: dataset root (official layout).
         map_dir: AV1 map folder (default ``root/map_files``); ignored for AV2.
         batch_size: scenes per batch (all loaders).
-        num_workers: DataLoader worker processes.
+        num_workers: DataLoader worker processes, at most the CPUs this process may use (the
+            value is a cap: a config's 4 runs 2 on a 2-core machine).
         train_split / val_split / test_split / predict_split: split folder names; None disables
             that loader (predict defaults to the test split).
         train_subset / val_subset / test_subset / predict_subset: use only the first n scenes.
         dilations: lane ``pre_d`` / ``suc_d`` hops (None: the dataset's default).
         crop: half side (m) of the scene crop box.
-        process_workers: processes used when a split is processed the first time.
+        process_workers: processes used when a split is processed the first time (at most the
+            usable CPUs, as ``num_workers``).
         strict: fail on the first bad input instead of skipping it.
         delta / horizon / a2a_radius / a2l_radius / a2a_self_loops: :class:`InteractionGraph`
             arguments (``a2a_self_loops``: keep each agent's own pair among the A2A edges).
@@ -159,6 +163,14 @@ class ScenarioDataModule(L.LightningDataModule):
         persistent_workers: keep the loader workers between epochs (only with workers).
         processed_root: folder for processed files (default ``root/processed``), e.g. when the
             data root is read-only.
+        max_agents / max_lane_nodes / max_relation_edges: size caps of one scene
+            (:class:`~proin_pyg.data.scene.SceneLimits`); a scene beyond one is a counted skip.
+        max_nodes / max_edges: token budget of one train / val batch
+            (:class:`~proin_pyg.data.sampler.BudgetBatchSampler`; None: fixed ``batch_size``).
+            Batches then hold at most ``batch_size`` scenes and at most ``max_nodes`` nodes
+            (lane nodes + agents × (1 + ``num_modes``)) and ``max_edges`` edges (the stored lane
+            edges + agents², the bound of the agent -> agent edges); a scene above the budget is
+            a batch of its own. One device only. Test and predict keep ``batch_size``.
 
     Only the splits a stage uses are processed (fit: train + val; validate: val; test: test;
     predict: the predict split), so a leaderboard-only root holding just the test split serves
@@ -179,7 +191,11 @@ class ScenarioDataModule(L.LightningDataModule):
                  a2a_radius: float = 100.0, a2l_radius: float = 7.0, num_modes: int = 6,
                  flip_p: float = 0.3, mask_p: float = 0.3, mask_fraction: float = 0.3,
                  pin_memory: bool | None = None, persistent_workers: bool = False,
-                 processed_root: str | None = None, a2a_self_loops: bool = False) -> None:
+                 processed_root: str | None = None, a2a_self_loops: bool = False,
+                 max_agents: int = SceneLimits.max_agents,
+                 max_lane_nodes: int = SceneLimits.max_lane_nodes,
+                 max_relation_edges: int = SceneLimits.max_relation_edges,
+                 max_nodes: int | None = None, max_edges: int | None = None) -> None:
         super().__init__()
         self.save_hyperparameters()
         self.dataset_cls = resolve_dataset_class(dataset_class)
@@ -244,8 +260,11 @@ class ScenarioDataModule(L.LightningDataModule):
         hp = self.hparams
         kwargs: dict[str, Any] = dict(root=hp.root, split=split, transform=transform,
                                       dilations=hp.dilations, crop=hp.crop,
-                                      num_workers=hp.process_workers, subset=subset,
+                                      num_workers=capped_workers(hp.process_workers), subset=subset,
                                       strict=hp.strict, processed_root=hp.processed_root)
+        for key in ("max_agents", "max_lane_nodes", "max_relation_edges"):
+            if key in hp:
+                kwargs[key] = hp[key]
         if issubclass(self.dataset_cls, Argoverse1Dataset):
             kwargs["map_dir"] = hp.map_dir
         return kwargs
@@ -278,15 +297,34 @@ class ScenarioDataModule(L.LightningDataModule):
     def _loader(self, stage: str, shuffle: bool) -> DataLoader:
         hp = self.hparams
         dataset = self.dataset(stage)
+        workers = capped_workers(hp.num_workers)
+        order = EpochRandomSampler(len(dataset), self._epoch) if shuffle else None
+        batching: dict[str, Any] = dict(batch_size=hp.batch_size, sampler=order)
+        if stage in ("train", "val") and (hp.get("max_nodes") or hp.get("max_edges")):
+            batching = dict(batch_sampler=self.budget_sampler(dataset, order))
         # the loader's own generator keeps its base-seed draw off the global RNG; the workers are
         # seeded by EpochWorkerInit, the order by EpochRandomSampler (both from seed and epoch)
-        return DataLoader(dataset, batch_size=hp.batch_size, collate_fn=collate_scenes,
-                          sampler=EpochRandomSampler(len(dataset), self._epoch) if shuffle else None,
+        return DataLoader(dataset, collate_fn=collate_scenes, **batching,
                           generator=torch.Generator().manual_seed(0),
-                          num_workers=hp.num_workers, pin_memory=self._pin_memory(),
-                          persistent_workers=hp.persistent_workers and hp.num_workers > 0,
-                          worker_init_fn=EpochWorkerInit(self._epoch_and_rank) if hp.num_workers > 0 else None,
-                          drop_last=False)
+                          num_workers=workers, pin_memory=self._pin_memory(),
+                          persistent_workers=hp.persistent_workers and workers > 0,
+                          worker_init_fn=EpochWorkerInit(self._epoch_and_rank) if workers > 0 else None)
+
+    def budget_sampler(self, dataset: ScenarioDataset, order: Sampler[int] | None
+                       ) -> BudgetBatchSampler:
+        """The :class:`BudgetBatchSampler` of ``max_nodes`` / ``max_edges`` over ``dataset``
+        (costs from its processed records: see the class docstring)."""
+        hp = self.hparams
+        trainer = getattr(self, "trainer", None)
+        if trainer is not None and trainer.world_size > 1:
+            raise ValueError("data.init_args.max_nodes / max_edges batch by a token budget on one "
+                             f"device only; this run has {trainer.world_size}: unset them")
+        sizes = dataset.sizes()
+        agents, lanes, edges = sizes[:, 0], sizes[:, 1], sizes[:, 2]
+        return BudgetBatchSampler(range(len(dataset)) if order is None else order,
+                                  nodes=lanes + agents * (1 + max(hp.num_modes, 0)),
+                                  edges=edges + agents * agents, max_nodes=hp.get("max_nodes"),
+                                  max_edges=hp.get("max_edges"), max_scenes=hp.batch_size)
 
     def _pin_memory(self) -> bool:
         """``pin_memory`` as configured, else whether the trainer's device is a CUDA GPU."""

@@ -263,7 +263,7 @@ class ScenarioDataset(Dataset):
         pre_transform: applied once before saving (part of the processed-folder hash).
         dilations: ``pre_d`` / ``suc_d`` hops (default: the class's ``default_dilations``).
         crop: half side (m) of the square around the focal agent kept in the scene.
-        num_workers: processing processes (0: in this process).
+        num_workers: processing processes (0: in this process), at most the usable CPUs.
         subset: keep only the first ``subset`` scenarios (in sorted order).
         strict: re-raise the first :class:`ScenarioError` instead of skipping the input.
         force_reload: delete this configuration's processed files and rebuild them.
@@ -403,6 +403,17 @@ class ScenarioDataset(Dataset):
             data = self.get(self.indices()[idx])
             return data if self.transform is None else transform_fresh(self.transform, data)
         return super().__getitem__(idx)
+
+    def sizes(self) -> np.ndarray:
+        """int64 [len, 3]: (agents, lane nodes, stored edges) of each scene in index order, from
+        the processed folder's records (a scene without one is loaded to count them)."""
+        out = np.zeros((len(self._names), 3), dtype=np.int64)
+        for i, name in enumerate(self._names):
+            record = self.records.get(name, [])
+            if len(record) < 4:
+                record = [None, *scene_sizes(self.get(i))]
+            out[i] = record[1:4]
+        return out
 
     def raw_path(self, idx: int) -> str:
         """The raw input (AV1 CSV / AV2 scenario folder) of scene ``idx``."""
