@@ -489,4 +489,6 @@ def test_lowered_caps_apply_to_processed_scenes_without_rebuilding(pit_root: Pat
     ds = av1_dataset(pit_root, max_agents=sizes[small][0])
     assert ds.scenario_ids == [small] and calls == []  # from the recorded sizes
     assert skipped_problem(ds, big).startswith(f"{sizes[big][0]} agents, above the cap")
+    with pytest.raises(ScenarioError, match=f"{big}.csv: {sizes[big][0]} agents, above the cap"):
+        av1_dataset(pit_root, max_agents=sizes[small][0], strict=True)
     assert av1_dataset(pit_root).scenario_ids == PIT and calls == []

@@ -50,7 +50,7 @@ from torch_geometric.data import Dataset
 from tqdm import tqdm
 
 from .av1 import load_city_map, map_file_city
-from .errors import ScenarioError
+from .errors import LimitError, ScenarioError
 from .scene import (AV1_AGENT_TYPES, AV1_LANE_FEATURES, AV2_AGENT_TYPES, AV2_LANE_FEATURES,
                     ScenarioGraph, SceneLimits, build_av1_scene, build_av2_scene)
 from proin_pyg.files import atomic_write_bytes, remove_stale_temporaries
@@ -547,6 +547,8 @@ class ScenarioDataset(Dataset):
             elif len(record) == 6:
                 problem = self.limits.problem(agents=record[1], lane_nodes=record[2],
                                               edges={record[5]: record[4]})
+                if problem is not None and self.strict:
+                    raise LimitError(raw, problem)
                 if problem is not None:
                     new_skipped[name] = problem
                     capped += 1
