@@ -321,25 +321,17 @@ def record_machine(run_dir: Path) -> None:
         _write_text(path, json.dumps(record, indent=1) + "\n")
 
 
-def collect(out: Path, rows: Sequence[Row], seeds: Sequence[int]) -> dict[str, dict[int, dict[str, Any]]]:
-    results: dict[str, dict[int, dict[str, Any]]] = {}
+def collect(out: Path, rows: Sequence[Row], seeds: Sequence[int],
+            name: str = "test_metrics.json") -> dict[str, dict[int, Any]]:
+    """label -> seed -> the run's ``name`` file (``test_metrics.json``; ``machine.json``: the
+    machine record); runs without it are left out."""
+    found: dict[str, dict[int, Any]] = {}
     for row in rows:
         for seed in seeds:
-            path = out / row.label / f"seed{seed}" / "test_metrics.json"
+            path = out / row.label / f"seed{seed}" / name
             if path.is_file():
-                results.setdefault(row.label, {})[seed] = json.loads(path.read_text())
-    return results
-
-
-def collect_machines(out: Path, rows: Sequence[Row], seeds: Sequence[int]) -> dict[str, dict[int, Any]]:
-    """label -> seed -> the run's ``machine.json`` record (runs without one are left out)."""
-    machines: dict[str, dict[int, Any]] = {}
-    for row in rows:
-        for seed in seeds:
-            path = out / row.label / f"seed{seed}" / "machine.json"
-            if path.is_file():
-                machines.setdefault(row.label, {})[seed] = json.loads(path.read_text())
-    return machines
+                found.setdefault(row.label, {})[seed] = json.loads(path.read_text())
+    return found
 
 
 def run_table(base: Path, rows: Sequence[Row], seeds: Sequence[int], out: Path, root: str,
@@ -365,7 +357,7 @@ def run_table(base: Path, rows: Sequence[Row], seeds: Sequence[int], out: Path, 
             print(f"{row.label} seed {seed}: {status}", flush=True)
             if status.startswith("failed"):
                 failures.append(f"{row.label} seed {seed}: {status}")
-    table = format_table(collect(out, rows, seeds), reference, collect_machines(out, rows, seeds))
+    table = format_table(collect(out, rows, seeds), reference, collect(out, rows, seeds, "machine.json"))
     if not dry_run:
         _write_text(out / "table.md", table + "\n")
     return table, failures
@@ -407,7 +399,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.report:
         text = format_table(collect(args.out, rows, seeds), args.reference,
-                            collect_machines(args.out, rows, seeds))
+                            collect(args.out, rows, seeds, "machine.json"))
         print(text)
         return 0
     if args.av1_3k:
