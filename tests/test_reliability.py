@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from proin_pyg.checkpoint import CheckpointError
+from proin_pyg.checkpoint_files import CheckpointError
 from proin_pyg.cli import main
 from proin_pyg.module import ProInModule
 

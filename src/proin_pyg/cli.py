@@ -22,9 +22,9 @@ from lightning.pytorch import LightningDataModule, LightningModule
 from jsonargparse import ActionYesNo, Namespace
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
-from proin_pyg.checks import DATA_FIXED_ARGS, network_mismatches
-from proin_pyg.cli_checkpoint import (NETWORK, apply_checkpoint, move_outputs, pop_option, resolve_ckpt_path,
-                                      typed_options)
+from proin_pyg.cli_checkpoint import (NETWORK, apply_checkpoint_network, move_outputs, pop_option,
+                                      resolve_ckpt_path, typed_options)
+from proin_pyg.network_fit import DATA_FIXED_ARGS, network_mismatches
 
 
 def _class_of(class_path: str) -> type:
@@ -64,12 +64,12 @@ class ProInCLI(LightningCLI):
     run ``test`` with the best checkpoint, which writes ``test_metrics.json``. Checkpoints given
     with ``--ckpt_path`` are read with ``weights_only=True`` (the default of ``--weights_only``
     here) and checked first, so a refused or corrupted file is an error naming it
-    (:func:`proin_pyg.checkpoint.read_checkpoint`, :mod:`proin_pyg.registry`). Only the network's
+    (:func:`proin_pyg.checkpoint_files.read_checkpoint`, :mod:`proin_pyg.registry`). Only the network's
     shape is taken from such a checkpoint; options and paths come from the config and the command
     line (:mod:`proin_pyg.cli_checkpoint`). A typed ``--trainer.default_root_dir`` moves the
     outputs the configs put under theirs; ``fit``, ``test`` and ``predict`` end by listing them.
 
-    Links the network's data-fixed arguments (:data:`~proin_pyg.checks.DATA_FIXED_ARGS`: history and
+    Links the network's data-fixed arguments (:data:`~proin_pyg.network_fit.DATA_FIXED_ARGS`: history and
     future lengths, lane attributes, type vocabulary, dilations, modes) to the data module's
     ``network_args()`` (:func:`network_arg_from_data`), so a config sets each once, in ``data``.
     """
@@ -105,7 +105,7 @@ class ProInCLI(LightningCLI):
         config = self.config[subcommand]
         path = resolve_ckpt_path(config, self.parser.error)
         if path is not None:
-            apply_checkpoint(config, path, getattr(self, "_typed", set()), self.parser.error)
+            apply_checkpoint_network(config, path, getattr(self, "_typed", set()), self.parser.error)
 
     def after_instantiate_classes(self) -> None:
         share_log_version(getattr(self.trainer, "loggers", []))

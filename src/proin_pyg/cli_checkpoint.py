@@ -22,8 +22,8 @@ from typing import Any
 
 from jsonargparse import Namespace
 
-from proin_pyg.checkpoint import read_checkpoint
-from proin_pyg.checks import DATA_FIXED_ARGS, _same
+from proin_pyg.checkpoint_files import read_checkpoint
+from proin_pyg.network_fit import DATA_FIXED_ARGS, same_value
 from proin_pyg.registry import NETWORKS, RUNTIME_ARGS, check_hyper_parameters, network_class
 
 NETWORK = "model.init_args.model"  #: the network inside ProInModule, in the parsed config
@@ -47,7 +47,7 @@ def typed_options(args: Sequence[str]) -> set[str]:
 def find_last(config: Namespace) -> Path | None:
     """The newest ``last.ckpt`` / ``last-vN.ckpt`` under the config's ``ModelCheckpoint`` folders
     and ``trainer.default_root_dir`` (searched with its subfolders; ``lightning_logs`` if unset)."""
-    folders = [Path(d) for d in checkpoint_dirpaths(config)]
+    folders = [Path(d) for d in model_checkpoint_dirs(config)]
     roots = [Path(config.get("trainer.default_root_dir") or "lightning_logs")]
     found = [p for d in folders if d.is_dir() for p in d.iterdir() if LAST.fullmatch(p.name)]
     for root in roots:
@@ -59,11 +59,12 @@ def find_last(config: Namespace) -> Path | None:
 
 def search_places(config: Namespace) -> str:
     """Where :func:`find_last` looks, in words."""
-    places = [*checkpoint_dirpaths(config), config.get("trainer.default_root_dir") or "lightning_logs"]
+    places = [*model_checkpoint_dirs(config), config.get("trainer.default_root_dir") or "lightning_logs"]
     return ", ".join(dict.fromkeys(str(p) for p in places))
 
 
-def checkpoint_dirpaths(config: Namespace) -> list[str]:
+def model_checkpoint_dirs(config: Namespace) -> list[str]:
+    """The ``dirpath`` of every ``ModelCheckpoint`` callback of the config (where fit saves)."""
     callbacks = config.get("trainer.callbacks") or []
     return [cb.init_args.dirpath for cb in callbacks if isinstance(cb, Namespace)
             and str(cb.get("class_path", "")).endswith("ModelCheckpoint")
@@ -88,8 +89,8 @@ def resolve_ckpt_path(config: Namespace, error: Any) -> str | None:
     return str(path)
 
 
-def apply_checkpoint(config: Namespace, path: str, typed: set[str], error: Any) -> list[str]:
-    """Check the checkpoint at ``path`` and give ``config`` its network (the module's rule above).
+def apply_checkpoint_network(config: Namespace, path: str, typed: set[str], error: Any) -> list[str]:
+    """Check the checkpoint file at ``path`` and give ``config`` its network (the module's rule above).
 
     Args:
         config: the subcommand's parsed config (changed in place).
@@ -122,7 +123,7 @@ def apply_checkpoint(config: Namespace, path: str, typed: set[str], error: Any) 
         if key in RUNTIME_ARGS.get(cls, ()) or key in DATA_FIXED_ARGS:
             continue
         current = init_args.get(key)
-        if key in init_args and _same(current, value):
+        if key in init_args and same_value(current, value):
             continue
         if f"model.model.{key}" in typed:
             refused.append(f"--{NETWORK}.init_args.{key} {current!r} typed, checkpoint {value!r}")
@@ -140,6 +141,10 @@ def apply_checkpoint(config: Namespace, path: str, typed: set[str], error: Any) 
               file=sys.stderr)
     return notices
 
+
+#: the former names (``checkpoint`` said neither which callback nor what is taken from the file)
+checkpoint_dirpaths = model_checkpoint_dirs
+apply_checkpoint = apply_checkpoint_network
 
 #: init_args of loggers, callbacks and the module that name where outputs go
 OUTPUT_KEYS = ("save_dir", "dirpath", "output", "json_dir", "metrics_dir")

@@ -26,11 +26,12 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from proin_pyg.checkpoint import read_checkpoint
+from proin_pyg.checkpoint_files import read_checkpoint
 from proin_pyg.data.datamodule import ScenarioDataModule
 from proin_pyg.ensemble import ensemble_heads, flatten_heads
+from proin_pyg.forecasts import focal_predictions
 from proin_pyg.metrics import forecasting_metrics
-from proin_pyg.module import ProInModule, focal_predictions
+from proin_pyg.module import ProInModule
 
 from proin_pyg.tables import paired_cells
 

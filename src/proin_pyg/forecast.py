@@ -32,7 +32,8 @@ from proin_pyg.data.errors import ScenarioError
 from proin_pyg.data.scene import ScenarioGraph
 from proin_pyg.files import output_file
 from proin_pyg.io.json_writer import write_scenario_json
-from proin_pyg.module import ProInModule, constant_velocity_fallback, focal_forecasts
+from proin_pyg.forecasts import constant_velocity_fallback, focal_forecasts
+from proin_pyg.module import ProInModule
 
 
 #: the formats ``proin forecast`` reads: an AV1 CSV file, an AV2 scenario folder

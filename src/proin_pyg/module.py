@@ -8,11 +8,8 @@ run continues in the same stage at the same learning rate.
 from __future__ import annotations
 
 import inspect
-import json
 import logging
-import math
 import os
-import warnings
 from pathlib import Path
 from typing import Any, Literal
 
@@ -23,36 +20,25 @@ from torch_geometric.data import HeteroData
 from torchmetrics import MetricCollection
 
 from proin_pyg import report
-from proin_pyg.baselines import ConstantVelocity
-from proin_pyg.checkpoint import CheckpointError, read_checkpoint, weights_mismatch
-from proin_pyg.checks import (DATA_FIXED_ARGS, network_mismatches, non_finite_inputs, sanitize_inputs,
-                              scenario_names)
+from proin_pyg.checkpoint_files import CheckpointError, read_checkpoint, weights_mismatch
 from proin_pyg.ensemble import FEATURES, ensemble_heads
-from proin_pyg.files import atomic_write_text
-from proin_pyg.io.frames import to_world_batched
+from proin_pyg.finite_inputs import non_finite_inputs, sanitize_inputs
+# the forecast helpers lived here: re-exported for ``from proin_pyg.module import ...``
+from proin_pyg.forecasts import (constant_velocity_fallback, focal_forecasts, focal_predictions,  # noqa: F401
+                                 focal_scenes)
 from proin_pyg.losses import ProInLoss
-from proin_pyg.metrics import (BranchStats, format_branch_table, forecasting_metric_collection,
-                               non_finite_forecasts)
+from proin_pyg.metrics import BranchStats, forecasting_metric_collection, non_finite_forecasts
+from proin_pyg.network_fit import DATA_FIXED_ARGS, network_mismatches
 from proin_pyg.registry import RUNTIME_ARGS, check_hyper_parameters, init_args_problem, network_class
 from proin_pyg.report import ScenarioReport
+from proin_pyg.report import finite_or_none as _finite_or_none  # noqa: F401 (its former name)
+from proin_pyg.scenario_names import scenario_names
 from proin_pyg.schedule import PAPER_LR_SCHEDULE, PAPER_STAGE2_START, lr_at, validate_schedule
 
 log = logging.getLogger(__name__)
 
 #: constructor arguments that are paths: never taken from a checkpoint
 PATH_HPARAMS = ("metrics_dir",)
-
-
-def focal_predictions(batch: HeteroData, traj: Tensor, prob: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Select the focal agent of every scene.
-
-    Args:
-        traj: [N, K, F, 2] scene-frame trajectories of all agents; prob: [N, K].
-    Returns:
-        traj [B, K, F, 2], prob [B, K], y [B, F, 2] of the B focal agents in scene order.
-    """
-    focal = batch["agent"].is_focal
-    return traj[focal], prob[focal], batch["agent"].y[focal]
 
 
 class ProInModule(LightningModule):
@@ -164,7 +150,7 @@ class ProInModule(LightningModule):
     def load(cls, path: str | os.PathLike[str], map_location: Any = "cpu") -> "ProInModule":
         """A module from a checkpoint alone (network rebuilt from the checkpoint), in eval mode.
 
-        The file is read with ``torch.load(weights_only=True)`` (:mod:`proin_pyg.checkpoint`). The
+        The file is read with ``torch.load(weights_only=True)`` (:mod:`proin_pyg.checkpoint_files`). The
         network is built only if its class is registered (:mod:`proin_pyg.registry`) and its
         arguments are plain values its signature names; the module's hyper-parameters are taken
         the same way, except paths (:data:`PATH_HPARAMS`: a checkpoint chooses no folder).
@@ -320,7 +306,7 @@ class ProInModule(LightningModule):
         metrics.update(traj[valid], prob[valid], y[valid])
         if where == "test":
             self.test_branches.update(traj[valid], prob[valid], y[valid])
-            self.test_report.update(batch, _focal_scenes(batch)[valid], traj[valid], prob[valid],
+            self.test_report.update(batch, focal_scenes(batch)[valid], traj[valid], prob[valid],
                                     y[valid])
 
     def validation_step(self, batch: HeteroData, batch_idx: int) -> None:
@@ -337,7 +323,7 @@ class ProInModule(LightningModule):
         self._test_counts = [0, 0, 0, 0]
 
     def on_test_epoch_end(self) -> None:
-        """Write ``test_metrics.json``, the per-scenario CSV and the plots (rank 0).
+        """Write ``test_metrics.json``, the per-scenario CSV and the plots (rank 0; :mod:`proin_pyg.report`).
 
         Raises:
             RuntimeError: no scene could be evaluated, or every forecast was non-finite (NaN or
@@ -345,25 +331,16 @@ class ProInModule(LightningModule):
         """
         counts = torch.tensor(self._test_counts, dtype=torch.long, device=self.device)
         scored, unscored, bad, broken = (int(c) for c in self.trainer.strategy.reduce(counts, reduce_op="sum"))
-        counts_entry = {"focal_agents_evaluated": scored, "focal_agents_without_ground_truth": unscored,
-                        "focal_agents_non_finite_forecast": broken, "batches_skipped": bad}
+        counts_entry = report.test_counts(scored, unscored, broken, bad)
         if scored == 0 or broken == scored:
             self.test_metrics.reset()
             self.test_branches.reset()
             self.test_report.reset()
-            if scored:
-                ckpt = self.trainer.ckpt_path
-                source = f"the checkpoint {ckpt}" if ckpt else "the model's weights (no checkpoint given)"
-                raise RuntimeError(f"test: every one of the {scored} forecasts of the split is non-finite "
-                                   f"(NaN or inf): {source} cannot forecast; no metrics written")
-            if unscored == 0:
-                raise RuntimeError(f"test: no scene could be evaluated: all {bad} batches were skipped "
-                                   "for non-finite values (see the warnings above)")
-            note = (f"test: the split has no ground truth (none of its {unscored} focal agents has a "
-                    "complete future, as in a leaderboard test split): no metrics computed")
+            note = report.no_metrics_note(scored, unscored, bad, self.trainer.ckpt_path)
             log.warning(note)
             if self.trainer.is_global_zero:
-                self._write_metrics({"ground_truth": False, "note": note, **counts_entry})
+                report.write_metrics({"ground_truth": False, "note": note, **counts_entry},
+                                     self._results_dir())
             return
         if broken:
             log.warning("test: %d of the %d forecasts are non-finite (NaN or inf): counted as misses and "
@@ -377,115 +354,19 @@ class ProInModule(LightningModule):
         rows = self.test_report.gathered_rows()  # every process takes part in the gather
         self.test_report.reset()
         if self.trainer.is_global_zero:
-            table = format_branch_table(fde, hit)
-            print("\nPer-branch FDE / Hit Rate (Table III):\n" + table)
-            self._write_metrics({**{k: float(v) for k, v in values.items()}, "ground_truth": True,
-                                 **counts_entry, "branch_fde": fde.reshape(-1).tolist(),
-                                 "branch_hit_rate": hit.reshape(-1).tolist()})
-            self._write_report(rows)
+            loaders = self.trainer.test_dataloaders
+            loader = loaders[0] if isinstance(loaders, (list, tuple)) else loaders
+            report.write_test_results(self._results_dir(), values, counts_entry, fde, hit, rows,
+                                      self.model, loader, self.test_report.num_plots, self.device,
+                                      self.trainer)
 
     def _results_dir(self) -> Path:
+        """Where ``test`` writes: ``metrics_dir``, else the logger's folder, else ``.``."""
         return Path(self.metrics_dir or (self.logger.log_dir if self.logger and self.logger.log_dir else "."))
-
-    def _write_report(self, rows: list[list[Any]]) -> None:
-        """``test_per_scenario.csv`` and the plots of the worst and best scenes (see
-        :mod:`proin_pyg.report`); a plotting failure is a warning, never a failed test run."""
-        folder = self._results_dir()
-        print(f"per-scenario results written to {report.write_csv(rows, folder / report.CSV_NAME)}")
-        loaders = self.trainer.test_dataloaders
-        loader = loaders[0] if isinstance(loaders, (list, tuple)) else loaders
-        try:
-            paths = report.plot_extremes(self.model, loader, rows, self.test_report.num_plots,
-                                         folder / report.PLOT_DIR, self.device, self.trainer)
-        except Exception as err:  # the metrics are written; plots must not fail the run
-            warnings.warn(f"plotting the worst and best test scenes failed: {type(err).__name__}: {err}")
-            return
-        if paths:
-            print(f"plots of the worst and best scenes written to {folder / report.PLOT_DIR}")
-
-    def _write_metrics(self, payload: dict[str, Any]) -> None:
-        """``test_metrics.json`` (valid JSON: a NaN, e.g. of a branch never best, becomes null)."""
-        path = self._results_dir() / "test_metrics.json"
-        atomic_write_text(path, json.dumps(_finite_or_none(payload), indent=2, allow_nan=False))
-        print(f"test metrics written to {path}")
 
     def predict_step(self, batch: HeteroData, batch_idx: int) -> dict[str, Any]:
         """Focal-agent forecasts in the city frame: one entry per scene of the batch."""
         return focal_forecasts(batch, *self.predict_modes(batch))
 
 
-def _focal_scenes(batch: HeteroData) -> Tensor:
-    """long [B]: the scene (index in the batch) of each focal agent, in scene order."""
-    agent = batch["agent"]
-    scene = agent.get("batch")
-    if scene is None:  # a single scene, not collated
-        return torch.zeros(int(agent.is_focal.sum()), dtype=torch.long, device=agent.is_focal.device)
-    return scene[agent.is_focal]
-
-
-def constant_velocity_fallback(batch: HeteroData, traj: Tensor, prob: Tensor
-                               ) -> tuple[Tensor, Tensor, Tensor]:
-    """Replace the focal forecasts that are not finite by a constant-velocity forecast.
-
-    A scene whose forecast holds NaN or inf (a numerical failure of the network on that scene)
-    gets the :class:`~proin_pyg.baselines.ConstantVelocity` forecast of its focal agent in all K
-    modes, each with probability 1/K, so that a leaderboard file still covers every scenario.
-
-    Args:
-        traj: [B, K, F, 2] scene-frame focal forecasts; prob: [B, K] (see :func:`focal_predictions`).
-    Returns:
-        (traj [B, K, F, 2], prob [B, K], replaced bool [B]).
-    """
-    bad = ~(torch.isfinite(traj).flatten(1).all(dim=1) & torch.isfinite(prob).all(dim=1))
-    cv = ConstantVelocity(future_steps=traj.shape[2])(batch).traj[0, batch["agent"].is_focal, 0]
-    traj = torch.where(bad[:, None, None, None], cv[:, None].to(traj.dtype), traj)
-    prob = torch.where(bad[:, None], torch.full_like(prob, 1.0 / prob.shape[1]), prob)
-    return traj, prob, bad
-
-
-def focal_forecasts(batch: HeteroData, traj: Tensor, prob: Tensor) -> dict[str, Any]:
-    """The focal agents' forecasts of a batch in the city frame.
-
-    Non-finite focal forecasts are replaced by :func:`constant_velocity_fallback` and flagged.
-
-    Args:
-        traj: [N, K, F, 2] scene-frame forecasts of all agents; prob: [N, K].
-    Returns:
-        ``scenario_id``, ``city``, ``track_id`` (lists of B), ``traj`` float64 [B, K, F, 2] city
-        frame, ``prob`` [B, K], ``fallback`` (list of B bools: forecast replaced).
-    """
-    traj, prob, _ = focal_predictions(batch, traj, prob)
-    traj, prob, fallback = constant_velocity_fallback(batch, traj, prob)
-    world = to_world_batched(traj.double(), batch.origin.double(), batch.rotation.double())
-    focal = batch["agent"].is_focal.nonzero().flatten().tolist()
-    track_ids = [tid for ids in _as_lists(batch["agent"].track_id) for tid in ids]
-    return {
-        "scenario_id": scenario_names(batch),
-        "city": _as_list(batch.city),
-        "track_id": [track_ids[i] for i in focal],
-        "traj": world.detach().cpu(),
-        "prob": prob.detach().cpu(),
-        "fallback": fallback.cpu().tolist(),
-    }
-
-
-def _finite_or_none(value: Any) -> Any:
-    """``value`` with every non-finite float (in nested lists / dicts) replaced by None."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite_or_none(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_or_none(v) for v in value]
-    return value
-
-
-def _as_list(value: Any) -> list[Any]:
-    return [value] if isinstance(value, str) else list(value)
-
-
-def _as_lists(value: Any) -> list[list[str]]:
-    """``track_id`` is a list of str for one scene and a list of lists after batching."""
-    if value and isinstance(value[0], str):
-        return [list(value)]
-    return [list(v) for v in value]
+_focal_scenes = focal_scenes  #: its former private name

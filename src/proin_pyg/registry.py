@@ -1,7 +1,7 @@
 """What a checkpoint may name: the network classes it may build and the module its hyper-parameters
 may name, with plain constructor arguments only.
 
-A checkpoint is data, not code. ``torch.load(weights_only=True)`` (:mod:`proin_pyg.checkpoint`)
+A checkpoint is data, not code. ``torch.load(weights_only=True)`` (:mod:`proin_pyg.checkpoint_files`)
 keeps pickled objects out, but a checkpoint still *names* things: the network class of its
 ``proin_network`` entry, and the ``_class_path`` / ``_instantiator`` of its ``hyper_parameters``
 (what Lightning imports and calls). Only the names of this module are accepted:
@@ -12,7 +12,7 @@ keeps pickled objects out, but a checkpoint still *names* things: the network cl
 * constructor arguments that the class's signature names, each a plain value (None, bool, int,
   float, str, or lists / str-keyed dicts of those) and never a nested ``class_path``.
 
-Anything else is a :class:`~proin_pyg.checkpoint.CheckpointError` naming the file and the entry,
+Anything else is a :class:`~proin_pyg.checkpoint_files.CheckpointError` naming the file and the entry,
 raised before any class is called. A network of your own is added with :func:`register_network`
 (code you run, not a file you load).
 """
@@ -26,7 +26,7 @@ from typing import Any
 import torch
 
 from proin_pyg.baselines import ConstantVelocity
-from proin_pyg.checkpoint import CheckpointError
+from proin_pyg.checkpoint_files import CheckpointError
 from proin_pyg.nn.proin import ProIn
 
 #: class path -> network class that a checkpoint may build

@@ -1,4 +1,11 @@
-"""Per-scenario test results: ``test_per_scenario.csv`` and plots of the worst and best scenes.
+"""The test reports: ``test_metrics.json``, the Table III print, ``test_per_scenario.csv`` and plots of
+the worst and best scenes.
+
+:class:`proin_pyg.module.ProInModule` computes the metrics and, at the end of ``test`` (rank 0),
+hands them to :func:`write_test_results` (or, for a split without ground truth, a note to
+:func:`write_metrics`; :func:`no_metrics_note` says which, or raises when nothing could be
+evaluated). ``test_metrics.json`` (:data:`METRICS_NAME`) holds the official metrics, the counts of
+:func:`test_counts` and the per-branch FDE / hit rate (Table III), every non-finite number as null.
 
 :class:`ScenarioReport` collects, for every tested scenario, the metrics of
 :func:`proin_pyg.metrics.forecasting_metrics` (the same definitions as ``test_metrics.json``, so the
@@ -19,8 +26,10 @@ rows of all processes are gathered on rank 0.
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -29,12 +38,13 @@ import torch
 from torch import Tensor
 from torch_geometric.data import HeteroData
 
-from proin_pyg.checks import scenario_names
-from proin_pyg.files import atomic_path, output_file
-from proin_pyg.metrics import forecasting_metrics, non_finite_forecasts
+from proin_pyg.scenario_names import scenario_names
+from proin_pyg.files import atomic_path, atomic_write_text, output_file
+from proin_pyg.metrics import format_branch_table, forecasting_metrics, non_finite_forecasts
 
 log = logging.getLogger(__name__)
 
+METRICS_NAME = "test_metrics.json"
 CSV_NAME = "test_per_scenario.csv"
 PLOT_DIR = "test_plots"
 KS = (6, 1)
@@ -180,3 +190,78 @@ def plot_extremes(model: torch.nn.Module, loader: Any, rows: Sequence[Sequence[A
             fig.clear()
         paths.append(Path(f"{stem}.png"))
     return paths
+
+
+# --------------------------------------------------------------------------- end of a test epoch
+
+
+def test_counts(scored: int, unscored: int, broken: int, skipped: int) -> dict[str, int]:
+    """The counts entry of ``test_metrics.json``: focal agents evaluated, without ground truth and
+    with a non-finite forecast, and batches skipped (non-finite inputs)."""
+    return {"focal_agents_evaluated": scored, "focal_agents_without_ground_truth": unscored,
+            "focal_agents_non_finite_forecast": broken, "batches_skipped": skipped}
+
+
+def no_metrics_note(scored: int, unscored: int, skipped: int, ckpt_path: str | None) -> str:
+    """Why a test with no finite forecast of a scene with ground truth has no metrics: the note of
+    a split without ground truth (as a leaderboard test split), to log and write.
+
+    Raises:
+        RuntimeError: every one of the ``scored`` forecasts is non-finite (NaN or inf: broken
+            weights, named by ``ckpt_path``), or no scene could be evaluated (every batch skipped).
+    """
+    if scored:
+        source = f"the checkpoint {ckpt_path}" if ckpt_path else "the model's weights (no checkpoint given)"
+        raise RuntimeError(f"test: every one of the {scored} forecasts of the split is non-finite "
+                           f"(NaN or inf): {source} cannot forecast; no metrics written")
+    if unscored == 0:
+        raise RuntimeError(f"test: no scene could be evaluated: all {skipped} batches were skipped "
+                           "for non-finite values (see the warnings above)")
+    return (f"test: the split has no ground truth (none of its {unscored} focal agents has a "
+            "complete future, as in a leaderboard test split): no metrics computed")
+
+
+def finite_or_none(value: Any) -> Any:
+    """``value`` with every non-finite float (in nested lists / dicts) replaced by None."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_none(v) for v in value]
+    return value
+
+
+def write_metrics(payload: dict[str, Any], folder: Path) -> Path:
+    """``<folder>/test_metrics.json`` (valid JSON: a NaN, e.g. of a branch never best, becomes null)."""
+    path = Path(folder) / METRICS_NAME
+    atomic_write_text(path, json.dumps(finite_or_none(payload), indent=2, allow_nan=False))
+    print(f"test metrics written to {path}")
+    return path
+
+
+def write_scenarios(rows: Sequence[Sequence[Any]], folder: Path, model: torch.nn.Module, loader: Any,
+                    num_plots: int, device: torch.device, trainer: Any = None) -> None:
+    """``test_per_scenario.csv`` and the plots of the worst and best scenes (:func:`plot_extremes`);
+    a plotting failure is a warning, never a failed test run."""
+    folder = Path(folder)
+    print(f"per-scenario results written to {write_csv(rows, folder / CSV_NAME)}")
+    try:
+        paths = plot_extremes(model, loader, rows, num_plots, folder / PLOT_DIR, device, trainer)
+    except Exception as err:  # the metrics are written; plots must not fail the run
+        warnings.warn(f"plotting the worst and best test scenes failed: {type(err).__name__}: {err}")
+        return
+    if paths:
+        print(f"plots of the worst and best scenes written to {folder / PLOT_DIR}")
+
+
+def write_test_results(folder: Path, values: dict[str, Any], counts: dict[str, int], fde: Tensor,
+                       hit: Tensor, rows: Sequence[Sequence[Any]], model: torch.nn.Module, loader: Any,
+                       num_plots: int, device: torch.device, trainer: Any = None) -> None:
+    """Print Table III (per-branch FDE / hit rate), write ``test_metrics.json`` (the metric
+    ``values``, ``counts``, the branches' FDE and hit rate) and :func:`write_scenarios`."""
+    print("\nPer-branch FDE / Hit Rate (Table III):\n" + format_branch_table(fde, hit))
+    write_metrics({**{k: float(v) for k, v in values.items()}, "ground_truth": True, **counts,
+                   "branch_fde": fde.reshape(-1).tolist(), "branch_hit_rate": hit.reshape(-1).tolist()},
+                  folder)
+    write_scenarios(rows, folder, model, loader, num_plots, device, trainer)

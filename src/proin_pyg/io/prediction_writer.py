@@ -8,7 +8,7 @@ At the end of ``predict`` this writer collects them and writes, atomically:
 * optionally one readable JSON per scenario (``json_dir``).
 
 A scenario whose network forecast was not finite carries the constant-velocity forecast of
-:func:`proin_pyg.module.constant_velocity_fallback` (all K modes, probability 1/K each); the writer
+:func:`proin_pyg.forecasts.constant_velocity_fallback` (all K modes, probability 1/K each); the writer
 names every such scenario and prints their count, so that a leaderboard file still covers every
 scenario and the replaced ones are known. A forecast still not finite after that (non-finite
 inputs) is left out of the file, also named and counted.

@@ -1,5 +1,5 @@
-"""Scene plots (matplotlib, Agg, no pyplot state): lanes, histories, ground truth, predictions and
-map-attention overlays in the style of the paper's Fig. 4; plus a Lightning ``PlotCallback``.
+"""Scene drawing (matplotlib, Agg, no pyplot state): lanes, histories, ground truth, predictions and
+map-attention overlays in the style of the paper's Fig. 4.
 
 Everything is drawn in the scene frame of ``docs/schema.md`` (focal agent at the origin, heading
 along +x), with matplotlib's Agg canvas used directly (``Figure`` + ``FigureCanvasAgg``), so the
@@ -8,12 +8,13 @@ constants), a legend strip under the panels (agents, truths, each focal forecast
 probability), a scale bar in metres, and the lane graph drawn lightly; attention colours and widens
 the lanes by their share of the focal agent's attention, on one scale with one colour bar per
 figure. A scene plot is ``FIG_INCHES`` wide, each Fig. 4 panel ``PANEL_INCHES``, at ``DPI``.
+
+Network outputs become plot inputs in :mod:`proin_pyg.viz.outputs`; the Lightning callback is
+:mod:`proin_pyg.viz.callback`.
 """
 from __future__ import annotations
 
-import inspect
 import os
-import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Optional
@@ -439,174 +440,3 @@ def plot_scene_files(scenes: Sequence[Any], trajs: Sequence[Any], probs: Sequenc
         fig.clear()
         paths.append(path)
     return paths
-
-
-# --------------------------------------------------------------------------- Lightning callback
-
-
-def _field(out: Any, name: str) -> Any:
-    if isinstance(out, Mapping):
-        return out.get(name)
-    return getattr(out, name, None)
-
-
-def scene_outputs(batch: Any, out: Any, num_scenes: int, head: int = 0) -> list[dict[str, Any]]:
-    """Split a batched network output into per-scene plotting inputs.
-
-    ``out.traj [H, N, K, F, 2]``, ``out.prob [H, N, K]``, optional ``out.attention`` (stage ->
-    list of ``(edge_index [2, E], weights [E, C])``). For each of the first ``num_scenes`` scenes:
-    ``{'data', 'traj' [K, F, 2] focal, 'prob' [K], 'attention': {stage: [L]}}``; attention (stages
-    ``m2a_e``, ``m2a_s``, ``m2a_m`` only, i.e. decoder 0; others are ignored) uses the last layer,
-    target = the focal agent (M2A_e/M2A_s) or its most probable mode node (M2A_m).
-    """
-    traj, prob = _field(out, "traj")[head].detach(), _field(out, "prob")[head].detach()
-    attention = _field(out, "attention") or {}
-    agent_ptr, lane_ptr = batch["agent"].ptr, batch["lane"].ptr
-    k = traj.shape[1]
-    scenes = []
-    for b in range(min(num_scenes, len(agent_ptr) - 1)):
-        data = batch.get_example(b)
-        a0, l0 = int(agent_ptr[b]), int(lane_ptr[b])
-        focal = a0 + _focal_index(data)
-        best = int(prob[focal].argmax())
-        att = {}
-        for stage, layers in attention.items():
-            if stage not in STAGES or not layers:  # lane -> agent/mode stages only
-                continue
-            edge_index, weights = layers[-1]
-            target = focal * k + best if stage == "m2a_m" else focal
-            full = lane_attention(edge_index.cpu(), weights.cpu(), target, int(lane_ptr[-1]))
-            att[stage] = full[l0:int(lane_ptr[b + 1])]
-        scenes.append({"data": data, "traj": traj[focal].cpu(), "prob": prob[focal].cpu(),
-                       "attention": att})
-    return scenes
-
-
-SCENE_ATTENTION = (("m2a_m", "M2A$_m$ attention of the most probable forecast (%)"),
-                   ("m2a_s", "M2A$_s$ attention of the focal agent (%)"),
-                   ("m2a_e", "M2A$_e$ attention of the focal agent (%)"))
-"""The stage whose attention a scene plot emphasises: the last one the network has."""
-
-
-def plot_scene_outputs(item: Mapping[str, Any], path: Optional[str | os.PathLike] = None,
-                       attention_path: Optional[str | os.PathLike] = None,
-                       title: Optional[str] = None) -> dict[str, Figure]:
-    """The plots of one :func:`scene_outputs` item: ``'scene'`` (forecasts, with the lanes of the
-    last M2A stage's attention emphasised) and, when the item has attention, ``'attention'``
-    (the Fig. 4 panels, same colours). Writes the PNGs whose paths are given."""
-    att = item.get("attention") or {}
-    stage = next(((name, label) for name, label in SCENE_ATTENTION if name in att), None)
-    norm = _attention_norm(list(att.values())) if att else None  # the panels' scale
-    figs = {"scene": plot_scene(item["data"], item["traj"], item["prob"], path,
-                                attention=None if stage is None else att[stage[0]], title=title,
-                                attention_label=stage[1] if stage else ATTENTION_LABEL,
-                                attention_norm=norm)}
-    if att:
-        figs["attention"] = plot_attention_stages(item["data"], att, attention_path, item["traj"],
-                                                  item["prob"], title=title)
-    return figs
-
-
-def log_figures(trainer: Any, figures: Mapping[str, Figure], step: int) -> int:
-    """Add ``figures`` (tag -> figure) to every TensorBoard logger of ``trainer`` (Lightning's
-    ``trainer.loggers``) with ``add_figure``; returns how many loggers took them."""
-    from lightning.pytorch.loggers import TensorBoardLogger
-
-    loggers = [logger for logger in getattr(trainer, "loggers", None) or []
-               if isinstance(logger, TensorBoardLogger)]
-    for logger in loggers:
-        for tag, fig in figures.items():
-            logger.experiment.add_figure(tag, fig, global_step=step, close=False)
-    return len(loggers)
-
-
-def network_outputs(model: torch.nn.Module, batch: Any) -> Any:
-    """``model(batch)`` in eval mode without gradients, with the attention when the model can
-    return it; the model's training flag is restored afterwards."""
-    kwargs = {}
-    if "return_attention" in inspect.signature(model.forward).parameters:
-        kwargs["return_attention"] = True
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad():
-            return model(batch, **kwargs)
-    finally:
-        model.train(was_training)
-
-
-def _build_plot_callback() -> type:
-    import lightning.pytorch as pl
-
-    class PlotCallback(pl.Callback):
-        """Every ``every_n_epochs`` validation epochs, plot the focal predictions (head 0) of the
-        first ``num_scenes`` scenes of the first validation batch.
-
-        PNGs go to ``out_dir`` (default ``<logger.log_dir>/plots``) as
-        ``epoch<E>_<scenario>.png`` (+ ``..._attention.png`` when the model returns attention);
-        every TensorBoard logger of the trainer also gets the figures (``add_figure``, tags
-        ``val_scene/<i>`` and ``val_attention/<i>``). Plotting errors are turned into warnings so
-        they never stop training.
-        """
-
-        def __init__(self, every_n_epochs: int = 1, num_scenes: int = 2,
-                     out_dir: Optional[str] = None) -> None:
-            super().__init__()
-            self.every_n_epochs = every_n_epochs
-            self.num_scenes = num_scenes
-            self.out_dir = out_dir
-
-        def _loader(self, trainer: pl.Trainer) -> Any:
-            dm = getattr(trainer, "datamodule", None)
-            loader = dm.val_dataloader() if dm is not None else trainer.val_dataloaders
-            if isinstance(loader, (list, tuple)):
-                loader = loader[0] if loader else None
-            return loader
-
-        def _dir(self, trainer: pl.Trainer) -> Path:
-            if self.out_dir is not None:
-                return Path(self.out_dir)
-            log_dir = getattr(trainer.logger, "log_dir", None) if trainer.logger else None
-            return Path(log_dir or trainer.default_root_dir) / "plots"
-
-        def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-            if trainer.sanity_checking or not trainer.is_global_zero:
-                return
-            if self.every_n_epochs <= 0 or (trainer.current_epoch + 1) % self.every_n_epochs:
-                return
-            try:
-                self._plot(trainer, pl_module)
-            except Exception as err:  # plotting must never kill a training run
-                warnings.warn(f"PlotCallback failed: {type(err).__name__}: {err}")
-
-        def _plot(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-            loader = self._loader(trainer)
-            if loader is None:
-                return
-            batch = next(iter(loader)).to(pl_module.device)
-            out = network_outputs(pl_module.model, batch)
-            out_dir = self._dir(trainer)
-            epoch = trainer.current_epoch
-            for i, item in enumerate(scene_outputs(batch, out, self.num_scenes)):
-                sid = plain_name(_scenario_id(item["data"]) or str(i))
-                name = f"epoch{epoch:03d}_{sid}"
-                figs = plot_scene_outputs(item, out_dir / f"{name}.png",
-                                          out_dir / f"{name}_attention.png",
-                                          title=f"scenario {sid} (epoch {epoch})")
-                log_figures(trainer, {f"val_{kind}/{i}": fig for kind, fig in figs.items()},
-                            trainer.global_step)
-                for fig in figs.values():
-                    fig.clear()
-
-    PlotCallback.__module__ = __name__
-    PlotCallback.__qualname__ = "PlotCallback"
-    return PlotCallback
-
-
-def __getattr__(name: str) -> Any:
-    """Build ``PlotCallback`` on first access so importing this module does not import Lightning."""
-    if name == "PlotCallback":
-        cls = _build_plot_callback()
-        globals()[name] = cls
-        return cls
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
