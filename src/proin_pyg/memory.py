@@ -1,16 +1,16 @@
 """Allocator tuning for processes that allocate large, short-lived tensors.
 
-Two levers, both measured in bench/README.md ("Memory at speed"):
+Two levers, both measured in bench/README.md ("Allocators"; the figures are there, not here):
 
 - :func:`keep_freed_memory` (asked for with ``keep_freed_memory: true``, which ``conf/lean.yaml``
   sets; applied on CPU jobs only, see :func:`tune_cpu_allocator`): glibc keeps freed blocks for
   reuse instead of unmapping them, so big tensors are not page-faulted in again on every step.
-  Fast, but glibc's heap fragments and the resident set grows to about twice the live tensors.
+  Fast, but glibc's heap fragments and the resident set grows well beyond the live tensors.
 - jemalloc or tcmalloc preloaded (``env $(proin malloc jemalloc) proin fit ...``): just as fast
-  and about 1.5 GB smaller for AV1 batch 32 (size-class allocators do not fragment the way
-  glibc's heap does). :func:`malloc_env` gives the environment; the libraries are system packages
-  (Debian/Ubuntu ``libjemalloc2`` / ``libtcmalloc-minimal4``, conda-forge ``jemalloc`` /
-  ``gperftools``), not Python ones, and must be loaded at process start.
+  and smaller (size-class allocators do not fragment the way glibc's heap does).
+  :func:`malloc_env` gives the environment; the libraries are system packages (Debian/Ubuntu
+  ``libjemalloc2`` / ``libtcmalloc-minimal4``, conda-forge ``jemalloc`` / ``gperftools``), not
+  Python ones, and must be loaded at process start.
 """
 from __future__ import annotations
 
@@ -35,7 +35,8 @@ class _Allocator(NamedTuple):
 
 
 MALLOC_LIBRARIES: dict[str, _Allocator] = {
-    # decay off: freed pages stay for reuse (jemalloc's default purging re-faults them: half speed)
+    # decay off: freed pages stay for reuse (jemalloc's default purging re-faults them: slower;
+    # bench/README.md, "Allocators")
     "jemalloc": _Allocator(("jemalloc",), ("libjemalloc.so*",),
                            {"MALLOC_CONF": "dirty_decay_ms:-1,muzzy_decay_ms:-1"}, "libjemalloc2", "jemalloc"),
     "tcmalloc": _Allocator(("tcmalloc_minimal", "tcmalloc"), ("libtcmalloc_minimal.so*", "libtcmalloc.so*"),
@@ -174,8 +175,9 @@ def allocator_hint() -> Optional[str]:
         return None
     for name in MALLOC_LIBRARIES:
         if find_malloc_library(name):
-            return (f"tip: {name} is installed; `env $(proin malloc {name}) proin fit ...` trains in about "
-                    "half the memory at the same speed (docs/choices.md, 'lean CPU training')")
+            return (f"tip: {name} is installed; `env $(proin malloc {name}) proin fit ...` trains in less "
+                    "memory at the same speed (docs/choices.md, 'lean CPU training'; bench/README.md, "
+                    "'Allocators')")
     return None
 
 
