@@ -49,6 +49,8 @@ def make_av2_root(data: Path, dest: Path, repeat: int) -> Path:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from proin_pyg.files import atomic_write_with
+
     out = dest / "train"
     out.mkdir(parents=True)
     folders = sorted((data / "argoverse2" / "train").iterdir()) + \
@@ -62,7 +64,9 @@ def make_av2_root(data: Path, dest: Path, repeat: int) -> Path:
             folder = out / sid
             folder.mkdir()
             ids = pa.array([sid] * table.num_rows, type=table.schema.field(column).type)
-            pq.write_table(table.set_column(column, "scenario_id", ids), folder / f"scenario_{sid}.parquet")
+            copy = table.set_column(column, "scenario_id", ids)
+            atomic_write_with(folder / f"scenario_{sid}.parquet",
+                              lambda tmp, copy=copy: pq.write_table(copy, tmp))
             os.symlink(map_json, folder / map_json.name)
     return dest
 

@@ -32,6 +32,7 @@ from torch_geometric.loader import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from graphs import random_scene  # noqa: E402
 
+from proin_pyg.files import atomic_write_with  # noqa: E402
 from proin_pyg.memory import keep_freed_memory, malloc_env  # noqa: E402
 from proin_pyg.nn import ProIn  # noqa: E402
 from proin_pyg.nn.proin import STAGES  # noqa: E402
@@ -209,7 +210,7 @@ def train_in_child(name: str, data: list[HeteroData], iters: int, threads: int, 
     env = {**preset.env, **(malloc_env(preset.malloc) if preset.malloc else {})}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "scenes.pt"
-        torch.save(data, path)
+        atomic_write_with(path, lambda tmp_path: torch.save(data, tmp_path))
         cmd = [sys.executable, __file__, "--child", name, "--scenes", str(path), "--iters", str(iters),
                "--threads", str(threads), "--mallopt-mb", "0" if env else str(mallopt_mb),
                "--kernels", kernels]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import tarfile
 import time
 from pathlib import Path
@@ -23,6 +24,7 @@ import yaml
 from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.data import ScenarioDataModule
 from proin_pyg.data.generated import GeneratedDataModule
+from proin_pyg.files import remove_stale_temporaries, temporary_name
 from proin_pyg.module import ProInModule
 from proin_pyg.nn import ProIn
 
@@ -36,12 +38,24 @@ def demo_config() -> dict[str, Any]:
 
 
 def real_root(cache: Path) -> Path:
+    """``cache/argoverse1-3k``, unpacked from the shared tarball if it is not there yet: into a
+    temporary folder beside it (:func:`proin_pyg.files.temporary_name`) that is renamed onto it
+    once complete, so a killed unpacking never leaves a partial folder that looks complete."""
     root = cache / "argoverse1-3k"
     if not (root / "val" / "data").is_dir():
         cache.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(cache, folders=(root.name,))
         print(f"unpacking {SHARED / 'argoverse1-3k.tar.xz'} into {cache} ...")
-        with tarfile.open(SHARED / "argoverse1-3k.tar.xz") as tar:
-            tar.extractall(cache, filter="data")
+        tmp = temporary_name(root)
+        tmp.mkdir()
+        try:
+            with tarfile.open(SHARED / "argoverse1-3k.tar.xz") as tar:
+                tar.extractall(tmp, filter="data")
+            if root.exists():  # an incomplete unpacking of an earlier version of this script
+                shutil.rmtree(root)
+            os.replace(tmp / root.name, root)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     return root
 
 
