@@ -42,7 +42,10 @@ def real_root(cache: Path) -> Path:
     temporary folder beside it (:func:`proin_pyg.files.temporary_name`) that is renamed onto it
     once complete, so a killed unpacking never leaves a partial folder that looks complete."""
     root = cache / "argoverse1-3k"
-    if not (root / "val" / "data").is_dir():
+    if root.exists() and not (root / "val" / "data").is_dir():
+        raise FileExistsError(f"{root} exists without val/data (an incomplete unpacking, or another folder): "
+                              "remove it to unpack the shared argoverse1-3k.tar.xz there")
+    if not root.exists():
         cache.mkdir(parents=True, exist_ok=True)
         remove_stale_temporaries(cache, folders=(root.name,))
         print(f"unpacking {SHARED / 'argoverse1-3k.tar.xz'} into {cache} ...")
@@ -51,8 +54,6 @@ def real_root(cache: Path) -> Path:
         try:
             with tarfile.open(SHARED / "argoverse1-3k.tar.xz") as tar:
                 tar.extractall(tmp, filter="data")
-            if root.exists():  # an incomplete unpacking of an earlier version of this script
-                shutil.rmtree(root)
             os.replace(tmp / root.name, root)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)

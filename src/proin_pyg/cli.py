@@ -210,10 +210,10 @@ COMMAND_HELP: dict[str, str] = {
     "test": "evaluate a checkpoint: test_metrics.json, test_per_scenario.csv, worst/best plots",
     "predict": "write the leaderboard file (AV1 h5 / AV2 parquet) of a checkpoint",
     "forecast": "forecasts of a checkpoint for raw scenario files (AV1 CSV, AV2 folder): JSON + PNG",
-    "plot": "plots of a checkpoint's forecasts and M2A attention maps (Fig. 4) for dataset scenes",
+    "plot": "plots of a checkpoint's forecasts and M2A attention maps (Fig. 4)",
     "synth": "generate scenarios in the official AV1 / AV2 file formats",
     "malloc": "print the environment that runs a command with jemalloc or tcmalloc",
-    "table": "the paper's tables from configs: rows x seeds of resumable runs, then mean ± std and paired intervals",
+    "table": "the paper's tables: rows x seeds as resumable runs, mean ± std, paired intervals",
     "ensemble-heads": "a self-ensemble checkpoint's heads alone against their k-means ensemble",
 }
 
