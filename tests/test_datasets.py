@@ -91,6 +91,27 @@ def test_av1_processing_order_and_attributes(av1_tmp: Path, av1_root: Path) -> N
     assert ("lane", "pre_4", "lane") not in other[0].edge_types
 
 
+def test_processed_folder_names_are_those_of_earlier_versions(tmp_path: Path, av1_root: Path,
+                                                              av2_root: Path) -> None:
+    """Moving code between modules (issue 27) keeps every processed folder's name: the hashes
+    below are those the code before the move gave, with and without pickled pre_transforms (whose
+    class paths are part of the hash)."""
+    from proin_pyg.data import RandomHistoryMask
+
+    data = tmp_path / "av1" / "train" / "data"
+    data.mkdir(parents=True)
+    shutil.copy(av1_root / "forecasting_sample" / "data" / "2645.csv", data)
+    folder = sorted((av2_root / "train").iterdir())[0]
+    shutil.copytree(folder, tmp_path / "av2" / "train" / folder.name)
+    pre = Compose([RandomHistoryMask(0.0), InteractionGraph(), AddModeNodes(6)])
+    assert Path(av1(tmp_path / "av1", av1_root).processed_dir).name == "train-5299db8ece"
+    assert Path(av1(tmp_path / "av1", av1_root, pre_transform=pre).processed_dir).name == "train-d3acd95e84"
+    av2 = tmp_path / "av2"
+    assert Path(Argoverse2Dataset(av2, "train", log=False).processed_dir).name == "train-50e0c029bd"
+    assert Path(Argoverse2Dataset(av2, "train", log=False, pre_transform=InteractionGraph()
+                                  ).processed_dir).name == "train-15d9aaaccd"
+
+
 def test_resumable(av1_tmp: Path, av1_root: Path, monkeypatch) -> None:
     av1(av1_tmp, av1_root)
     calls = count_calls(monkeypatch)
