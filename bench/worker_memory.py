@@ -55,8 +55,9 @@ def child(arm: str, steps: int, batch_size: int, hidden: int, warmup: int) -> di
     from proin_pyg.data.collate import collate_scenes
     from proin_pyg.nn import ProIn
 
-    if arm == "no trim":
-        datamodule.release_free_heap = lambda: False  # the worker is forked after this: it inherits it
+    from proin_pyg.memory import release_free_heap
+
+    hooks = () if arm == "no trim" else (release_free_heap,)  # as the command line hands it in
 
     class Cycled(Dataset):
         def __init__(self, scenes: list, length: int) -> None:
@@ -71,7 +72,7 @@ def child(arm: str, steps: int, batch_size: int, hidden: int, warmup: int) -> di
     torch.manual_seed(0)
     scenes = [random_scene(**{**AV1_SCENE, "seed": s}) for s in range(2 * batch_size)]
     loader = DataLoader(Cycled(scenes, steps * batch_size), batch_size=batch_size, collate_fn=collate_scenes,
-                        num_workers=1, worker_init_fn=datamodule.EpochWorkerInit(lambda: (0, 0)))
+                        num_workers=1, worker_init_fn=datamodule.EpochWorkerInit(lambda: (0, 0), hooks))
     model = ProIn(**{**AV1_NET, "hidden": hidden})
     opt = torch.optim.Adam(model.parameters(), 1e-3)
 

@@ -421,7 +421,7 @@ def _sizes(pit_root: Path) -> dict[str, tuple[int, int]]:
 
 def test_a_scene_beyond_the_agent_cap_is_a_skip_before_its_lane_graph(pit_root: Path,
                                                                       monkeypatch) -> None:
-    import proin_pyg.data.scene as scene
+    import proin_pyg.data.scene_builder as scene
 
     sizes = _sizes(pit_root)
     small, big = sorted(PIT, key=lambda n: sizes[n][0])

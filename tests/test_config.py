@@ -42,6 +42,12 @@ def test_network_takes_the_data_fixed_arguments_from_the_data(config: str, want:
     assert {k: got[k] for k in want} == want
 
 
+def test_dataset_kwargs_come_from_the_config(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    cli = build(monkeypatch, tmp_path, "-c", str(CONF / "av1.yaml"),
+                "--data.init_args.dataset_kwargs={map_dir: /maps, log: false}")
+    assert cli.datamodule.extra_dataset_kwargs == {"map_dir": "/maps", "log": False}
+
+
 def test_data_override_reaches_the_network(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     cli = build(monkeypatch, tmp_path, "-c", str(CONF / "av1.yaml"), "--data.init_args.dilations", "[1, 2]",
                 "--data.init_args.num_modes", "3")

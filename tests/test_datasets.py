@@ -371,6 +371,48 @@ def test_batching_invariance(av1_tmp: Path, av1_root: Path) -> None:
     assert torch.equal(batch["mode"].agent_index, expected)
 
 
+_NEW_DATASET = """
+from proin_pyg.data import Argoverse2Dataset
+
+
+class TaggedDataset(Argoverse2Dataset):
+    def __init__(self, root, split, tag: str = "", **kwargs):
+        self.tag = tag
+        super().__init__(root, split, **kwargs)
+"""
+
+
+def test_datamodule_passes_dataset_kwargs_to_a_new_dataset_class(av2_tmp: Path, tmp_path: Path,
+                                                                 monkeypatch) -> None:
+    """Issue 27: a new dataset is a dataset class (here one file) and a config; the data module
+    passes ``dataset_kwargs`` through without knowing the class."""
+    (tmp_path / "my_dataset.py").write_text(_NEW_DATASET)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    dm = ScenarioDataModule(dataset_class="my_dataset.TaggedDataset", root=str(av2_tmp), batch_size=2,
+                            train_split=None, test_split=None, dataset_kwargs={"tag": "mine"})
+    dm.setup("validate")
+    assert dm.dataset("val").tag == "mine" and len(dm.dataset("val")) == 2
+
+
+def test_datamodule_checks_dataset_kwargs_against_the_class(av1_root: Path) -> None:
+    maps = str(av1_root / "map_files")
+    kwargs = ScenarioDataModule(dataset_class="av1", dataset_kwargs={"map_dir": maps}
+                                )._dataset_kwargs("train", None, None)
+    assert kwargs["map_dir"] == maps and kwargs["root"] == "data/argoverse1"
+    assert ScenarioDataModule(dataset_class="av1", map_dir=maps)._dataset_kwargs("train", None, None
+                                                                               )["map_dir"] == maps
+    assert ScenarioDataModule(dataset_class="av1")._dataset_kwargs("train", None, None)["map_dir"] is None
+    # map_dir names AV1's map folder: another dataset class ignores it, as before
+    assert "map_dir" not in ScenarioDataModule(dataset_class="av2", map_dir=maps
+                                               )._dataset_kwargs("train", None, None)
+    with pytest.raises(ValueError, match="dataset_kwargs.bogus: Argoverse2Dataset takes no argument"):
+        ScenarioDataModule(dataset_class="av2", dataset_kwargs={"bogus": 1})
+    with pytest.raises(ValueError, match="dataset_kwargs.crop: the data module sets crop itself"):
+        ScenarioDataModule(dataset_class="av2", dataset_kwargs={"crop": 50.0})
+    with pytest.raises(ValueError, match="disagree: set it once"):
+        ScenarioDataModule(dataset_class="av1", map_dir=maps, dataset_kwargs={"map_dir": "/elsewhere"})
+
+
 def test_datamodule(av2_tmp: Path) -> None:
     dm = ScenarioDataModule(dataset_class="Argoverse2Dataset", root=str(av2_tmp), batch_size=2,
                             train_subset=3, num_modes=6, flip_p=1.0, mask_p=1.0)

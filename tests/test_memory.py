@@ -166,10 +166,12 @@ def test_loaders_pin_memory_when_training_on_cuda(generated_root: Path, device: 
 # memory. Without the trim the worker is left holding the old copy of every rewritten page.
 _FORKED_WORKER = r"""
 import ctypes, os, sys
-import proin_pyg.data.datamodule as datamodule
+from proin_pyg.cli import hand_worker_hooks
+from proin_pyg.data.generated import GeneratedDataModule
 from proin_pyg.memory import keep_freed_memory
-if sys.argv[1] == "no-trim":
-    datamodule.release_free_heap = lambda: False
+data = GeneratedDataModule(root=sys.argv[2])  # reads nothing before setup
+if sys.argv[1] == "trim":
+    hand_worker_hooks(data)  # as `proin fit` does after building the classes
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
 libc.free.argtypes, libc.memset.argtypes = [ctypes.c_void_p], [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]
@@ -184,7 +186,7 @@ keep_freed_memory()
 step(1)
 ready_r, ready_w = os.pipe(); go_r, go_w = os.pipe(); out_r, out_w = os.pipe()
 if os.fork() == 0:
-    datamodule.EpochWorkerInit(lambda: (0, 0))(0)
+    data.worker_init()(0)  # the loaders' worker_init_fn
     os.write(ready_w, b"r"); os.read(go_r, 1)
     os.write(out_w, str(private_mb()).encode()); os._exit(0)
 os.read(ready_r, 1); step(2); os.write(go_w, b"g")
@@ -193,16 +195,35 @@ print(os.read(out_r, 64).decode())
 
 
 @pytest.mark.skipif(not GLIBC or not Path("/proc/self/smaps_rollup").is_file(), reason="glibc Linux, /proc")
-def test_loader_workers_do_not_keep_the_trainers_rewritten_heap() -> None:
+def test_loader_workers_do_not_keep_the_trainers_rewritten_heap(tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env.pop("MALLOC_MMAP_THRESHOLD_", None)
     private = {}
     for arm in ("trim", "no-trim"):
-        run = subprocess.run([sys.executable, "-c", _FORKED_WORKER, arm], capture_output=True, text=True, env=env)
+        run = subprocess.run([sys.executable, "-c", _FORKED_WORKER, arm, str(tmp_path / "gen")],
+                             capture_output=True, text=True, env=env)
         assert run.returncode == 0, run.stderr
         private[arm] = float(run.stdout.split()[-1])
     assert private["no-trim"] > 100  # the 128 MB the trainer rewrote stayed with the worker
     assert private["trim"] < private["no-trim"] - 100
+
+
+def test_the_command_line_hands_the_heap_trim_to_the_loader_workers(monkeypatch: pytest.MonkeyPatch,
+                                                                   tmp_path: Path) -> None:
+    """data/ imports nothing from memory.py (tests/test_imports.py): the workers started by
+    ``proin fit`` get the trim because the command line hands it to the data module."""
+    from lightning.pytorch import LightningDataModule, LightningModule
+
+    from proin_pyg.cli import ProInCLI
+    from proin_pyg.data.generated import GeneratedDataModule
+
+    assert GeneratedDataModule(root=str(tmp_path / "gen")).worker_init().hooks == ()
+    monkeypatch.chdir(tmp_path)
+    conf = Path(__file__).resolve().parents[1] / "conf" / "demo.yaml"
+    cli = ProInCLI(LightningModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
+                   run=False, args=["-c", str(conf), f"--data.init_args.root={tmp_path / 'gen'}"],
+                   auto_configure_optimizers=False)
+    assert cli.datamodule.worker_init().hooks == (memory.release_free_heap,)
 
 
 def test_release_free_heap_only_on_glibc(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -125,6 +125,7 @@ class ProInCLI(LightningCLI):
 
     def instantiate_classes(self) -> None:
         super().instantiate_classes()
+        hand_worker_hooks(self.datamodule)
         config = self.config[self.subcommand] if self.subcommand else self.config
         if config.get("keep_freed_memory"):
             from proin_pyg.memory import tune_cpu_allocator
@@ -147,6 +148,17 @@ class ProInCLI(LightningCLI):
         if self.trainer.is_global_zero:
             lines = output_lines(self.trainer, self.model, subcommand)
             print(f"\n{subcommand}: outputs\n" + "\n".join(f"  {line}" for line in lines))
+
+
+def hand_worker_hooks(datamodule: Any) -> None:
+    """Hand the data module the loader-worker hooks of how this process runs: the trim of the
+    free heap a forked worker inherits (:func:`proin_pyg.memory.release_free_heap`). Data modules
+    without ``add_worker_hook`` are left alone."""
+    add = getattr(datamodule, "add_worker_hook", None)
+    if callable(add):
+        from proin_pyg.memory import release_free_heap
+
+        add(release_free_heap)
 
 
 def output_lines(trainer: Any, module: Any, subcommand: str) -> list[str]:

@@ -1,4 +1,5 @@
-"""Argoverse 1 readers: forecasting CSVs and the vector-map XML (FORMATS.md §A1, §A2).
+"""Argoverse 1: readers of the forecasting CSVs and the vector-map XML (FORMATS.md §A1, §A2) and
+the AV1 scene builder (:func:`build_av1_scene`: CSV + city map -> ScenarioGraph).
 
 No dependency on the ``argoverse`` package. City maps are parsed once per process
 (:func:`load_city_map`) and queried per scenario with :meth:`Av1CityMap.lanes_in_box`.
@@ -17,6 +18,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 
 from .errors import MapError, ScenarioError, check_complete, check_float32_range
+from .scene_builder import ScenarioGraph, build_scene
 from .types import LaneMap, Tracks, index_tracks
 
 AGENT_TYPES = ["AV", "AGENT", "OTHERS"]
@@ -474,3 +476,18 @@ def load_city_map(map_dir: str | os.PathLike[str], city: str) -> Av1CityMap:
     if isinstance(found, MapError):
         raise MapError(found.path, found.problem)
     return found
+
+
+# ----------------------------------------------------------------------------------------------
+# Scene
+# ----------------------------------------------------------------------------------------------
+def build_av1_scene(csv_path: str | os.PathLike[str], map_dir: str | os.PathLike[str], *,
+                    num_hist: int = 20, num_future: int = NUM_FUTURE, **kwargs) -> ScenarioGraph:
+    """Read an AV1 CSV, look up its city map (cached per process) and build the scene
+    (:func:`~proin_pyg.data.scene_builder.build_scene`; ``kwargs`` go to it: crop, dilations,
+    limits, ...). ``agent.x`` [N, num_hist, 3], ``y`` [N, num_future, 2], ``lane.x`` [L, 8]."""
+    tracks = read_av1_csv(csv_path, num_hist=num_hist, num_future=num_future)
+    city_map = load_city_map(map_dir, tracks.city)
+    kwargs.setdefault("lane_feature_names", list(LANE_FEATURES))
+    kwargs.setdefault("agent_types", list(AGENT_TYPES))
+    return build_scene(tracks, city_map, num_hist=num_hist, num_future=num_future, **kwargs)

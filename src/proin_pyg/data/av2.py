@@ -1,18 +1,25 @@
-"""Argoverse 2 readers: scenario parquet and local map JSON (FORMATS.md §B2-§B4).
+"""Argoverse 2: readers of the scenario parquet and the local map JSON (FORMATS.md §B2-§B4) and
+the AV2 scene builder (:func:`build_av2_scene`: scenario folder -> ScenarioGraph).
 
 No dependency on the ``av2`` package.
 """
 from __future__ import annotations
 
 import json
+import logging
 import os
+from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import MapError, ScenarioError, check_complete, check_float32_range
+from .scene_builder import ScenarioGraph, build_scene
 from .types import LaneMap, Tracks, gather_ranges, index_tracks
+
+log = logging.getLogger(__name__)
 
 OBJECT_TYPES = ["vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
                 "construction", "riderless_bicycle", "unknown"]
@@ -360,3 +367,38 @@ def _relations(path: str, ids: list[int], refs: list[tuple]) -> tuple[LaneMap, i
         pre=np.array(pre, dtype=np.int64).reshape(-1, 2).T, left=left, right=right, source=path,
     )
     return lane_map, dropped
+
+
+# ----------------------------------------------------------------------------------------------
+# Scene
+# ----------------------------------------------------------------------------------------------
+def av2_scenario_files(scenario_dir: str | os.PathLike[str]) -> tuple[Path, Path]:
+    """(parquet, map json) of an AV2 scenario folder; each must exist exactly once."""
+    folder = Path(scenario_dir)
+    found = []
+    for pattern in ("scenario_*.parquet", "log_map_archive_*.json"):
+        matches = sorted(folder.glob(pattern))
+        if len(matches) != 1:
+            raise ScenarioError(folder, f"expected one {pattern}, found {len(matches)}")
+        found.append(matches[0])
+    return found[0], found[1]
+
+
+def build_av2_scene(scenario_dir: str | os.PathLike[str], *, num_hist: int = NUM_HIST,
+                    num_future: int = 60, dilations: Sequence[int] = (1, 2, 4, 8),
+                    **kwargs) -> ScenarioGraph:
+    """Read an AV2 scenario folder (parquet + map JSON) and build the scene
+    (:func:`~proin_pyg.data.scene_builder.build_scene`; ``kwargs`` go to it). ``agent.x``
+    [N, num_hist, 3], ``y`` [N, num_future, 2], ``lane.x`` [L, 38].
+
+    Dilations default to the paper's AV2 setting LaneConv(1, 2, 4, 8).
+    """
+    parquet, map_json = av2_scenario_files(scenario_dir)
+    tracks = read_av2_scenario(parquet, num_hist=num_hist)
+    lanes, dropped = read_av2_map(map_json)
+    if dropped:
+        log.debug("%s: dropped %d lane references to lanes outside the map", map_json, dropped)
+    kwargs.setdefault("lane_feature_names", list(LANE_FEATURES))
+    kwargs.setdefault("agent_types", list(OBJECT_TYPES))
+    return build_scene(tracks, lanes, num_hist=num_hist, num_future=num_future,
+                       dilations=dilations, **kwargs)

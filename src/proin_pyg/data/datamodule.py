@@ -15,9 +15,10 @@ Example YAML (``data:`` section of a LightningCLI config)::
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 import random
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -27,11 +28,10 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 from torch_geometric.transforms import BaseTransform, Compose
 
-from ..memory import release_free_heap
 from .collate import collate_scenes
 from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset, capped_workers
 from .sampler import BudgetBatchSampler
-from .scene import SceneLimits
+from .scene_builder import SceneLimits
 from .transforms import AddModeNodes, InteractionGraph, RandomFlip, RandomHistoryMask
 
 
@@ -76,19 +76,25 @@ class EpochWorkerInit:
     (epoch, global rank) when the workers start: read in the worker (fork) or when the loader
     pickles this object for a spawned worker. With ``persistent_workers`` the workers keep their
     first epoch's seeding for the whole run, so that guarantee then holds only without resuming.
-    It also drops the free heap a forked worker inherits (:func:`proin_pyg.memory.release_free_heap`),
-    so each worker holds what it uses rather than a copy of the trainer's freed activations.
+
+    ``hooks`` (picklable callables without arguments) run first in each worker: the command line
+    hands in :func:`proin_pyg.memory.release_free_heap`, which drops the free heap a forked worker
+    inherits, so each worker holds what it uses rather than a copy of the trainer's freed
+    activations (:meth:`ScenarioDataModule.add_worker_hook`).
     """
 
-    def __init__(self, state_fn: Callable[[], tuple[int, int]]) -> None:
+    def __init__(self, state_fn: Callable[[], tuple[int, int]],
+                 hooks: Sequence[Callable[[], object]] = ()) -> None:
         self.state_fn = state_fn
+        self.hooks = tuple(hooks)
         self.state: tuple[int, int, int] | None = None
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"state_fn": None, "state": (run_seed(), *self.state_fn())}
+        return {"state_fn": None, "hooks": self.hooks, "state": (run_seed(), *self.state_fn())}
 
     def __call__(self, worker_id: int) -> None:
-        release_free_heap()
+        for hook in self.hooks:
+            hook()
         seed, epoch, rank = self.state or (run_seed(), *self.state_fn())
         seeds = np.random.SeedSequence([seed, epoch, rank, worker_id]).generate_state(3, dtype=np.uint64)
         torch.manual_seed(int(seeds[0]))
@@ -114,6 +120,39 @@ def resolve_dataset_class(name: str) -> type[ScenarioDataset]:
     if not (isinstance(cls, type) and issubclass(cls, ScenarioDataset)):
         raise TypeError(f"{name} is not a ScenarioDataset subclass")
     return cls
+
+
+#: the dataset arguments the data module sets itself (``dataset_kwargs`` cannot)
+MODULE_DATASET_ARGS = ("root", "split", "transform", "dilations", "crop", "num_workers", "subset",
+                       "strict", "processed_root", "max_agents", "max_lane_nodes", "max_relation_edges")
+
+
+def _extra_kwargs(cls: type[ScenarioDataset], dataset_kwargs: dict[str, Any] | None,
+                  map_dir: str | None) -> dict[str, Any]:
+    """``dataset_kwargs`` checked against ``cls``'s signature, with the ``map_dir`` shorthand in it
+    (when ``cls`` takes ``map_dir``; the data module then passes ``map_dir=None``, the class's
+    default, when none is set, as it always did for AV1).
+
+    Raises:
+        ValueError: a key the data module sets itself, one ``cls`` does not take, or ``map_dir``
+            given both ways with different values.
+    """
+    extra = dict(dataset_kwargs or {})
+    params = inspect.signature(cls).parameters
+    if "map_dir" in params:
+        if map_dir is not None and extra.get("map_dir", map_dir) != map_dir:
+            raise ValueError(f"map_dir={map_dir!r} and dataset_kwargs.map_dir="
+                             f"{extra['map_dir']!r} disagree: set it once")
+        extra.setdefault("map_dir", map_dir)
+    takes_any = any(p.kind is p.VAR_KEYWORD for p in params.values())
+    for key in extra:
+        if key in MODULE_DATASET_ARGS:
+            raise ValueError(f"dataset_kwargs.{key}: the data module sets {key} itself; use its "
+                             f"own argument (data.init_args.{key})")
+        if key not in params and not takes_any:
+            raise ValueError(f"dataset_kwargs.{key}: {cls.__name__} takes no argument {key!r} "
+                             f"(it takes {', '.join(n for n in params if n not in MODULE_DATASET_ARGS)})")
+    return extra
 
 
 _STAGE_SPLITS: dict[str | None, tuple[str, ...]] = {
@@ -143,7 +182,12 @@ class ScenarioDataModule(L.LightningDataModule):
         dataset_class: ``Argoverse1Dataset`` / ``Argoverse2Dataset`` (aliases ``av1``, ``av2``) or a
             dotted path to a :class:`ScenarioDataset` subclass.
         root: dataset root (official layout).
-        map_dir: AV1 map folder (default ``root/map_files``); ignored for AV2.
+        map_dir: shorthand for ``dataset_kwargs: {map_dir: ...}`` (AV1's map folder, default
+            ``root/map_files``), passed only to a dataset class that takes ``map_dir`` (ignored for
+            AV2, as before).
+        dataset_kwargs: further keyword arguments of the dataset class, passed through unchanged
+            (those of a new dataset, e.g. its map folder); the ones this module sets itself
+            (root, split, transform, dilations, crop, ...) are refused here.
         batch_size: scenes per batch (all loaders).
         num_workers: DataLoader worker processes, at most the CPUs this process may use (the
             value is a cap: a config's 4 runs 2 on a 2-core machine).
@@ -195,11 +239,25 @@ class ScenarioDataModule(L.LightningDataModule):
                  max_agents: int = SceneLimits.max_agents,
                  max_lane_nodes: int = SceneLimits.max_lane_nodes,
                  max_relation_edges: int = SceneLimits.max_relation_edges,
-                 max_nodes: int | None = None, max_edges: int | None = None) -> None:
+                 max_nodes: int | None = None, max_edges: int | None = None,
+                 dataset_kwargs: dict[str, Any] | None = None) -> None:
         super().__init__()
         self.save_hyperparameters()
         self.dataset_cls = resolve_dataset_class(dataset_class)
+        self.extra_dataset_kwargs = _extra_kwargs(self.dataset_cls, dataset_kwargs, map_dir)
         self.datasets: dict[str, ScenarioDataset] = {}
+        #: called first in each loader worker (:class:`EpochWorkerInit`); see :meth:`add_worker_hook`
+        self.worker_hooks: list[Callable[[], object]] = []
+
+    def add_worker_hook(self, hook: Callable[[], object]) -> None:
+        """Run ``hook()`` first in every loader worker this module starts (once per hook).
+
+        The data module knows nothing of how the run executes: whatever configures execution
+        hands its hooks in (the command line: :func:`proin_pyg.memory.release_free_heap`). A
+        spawned worker gets the hook pickled: a module-level function.
+        """
+        if hook not in self.worker_hooks:
+            self.worker_hooks.append(hook)
 
     def network_args(self) -> dict[str, Any]:
         """The network arguments the scenes of this module fix: history and future lengths, lane
@@ -265,9 +323,7 @@ class ScenarioDataModule(L.LightningDataModule):
         for key in ("max_agents", "max_lane_nodes", "max_relation_edges"):
             if key in hp:
                 kwargs[key] = hp[key]
-        if issubclass(self.dataset_cls, Argoverse1Dataset):
-            kwargs["map_dir"] = hp.map_dir
-        return kwargs
+        return {**kwargs, **self.extra_dataset_kwargs}
 
     def _running_stage(self) -> str | None:
         """The trainer's stage (fit / validate / test / predict), None outside a trainer."""
@@ -308,7 +364,12 @@ class ScenarioDataModule(L.LightningDataModule):
                           generator=torch.Generator().manual_seed(0),
                           num_workers=workers, pin_memory=self._pin_memory(),
                           persistent_workers=hp.persistent_workers and workers > 0,
-                          worker_init_fn=EpochWorkerInit(self._epoch_and_rank) if workers > 0 else None)
+                          worker_init_fn=self.worker_init() if workers > 0 else None)
+
+    def worker_init(self) -> EpochWorkerInit:
+        """The loaders' ``worker_init_fn``: seeding by (seed, epoch, rank, worker), then the
+        :attr:`worker_hooks`."""
+        return EpochWorkerInit(self._epoch_and_rank, self.worker_hooks)
 
     def budget_sampler(self, dataset: ScenarioDataset, order: Sampler[int] | None
                        ) -> BudgetBatchSampler:

@@ -49,10 +49,11 @@ import torch
 from torch_geometric.data import Dataset
 from tqdm import tqdm
 
-from .av1 import load_city_map, map_file_city
+from . import av1, av2
+from .av1 import build_av1_scene, load_city_map, map_file_city
+from .av2 import build_av2_scene
 from .errors import LimitError, ScenarioError
-from .scene import (AV1_AGENT_TYPES, AV1_LANE_FEATURES, AV2_AGENT_TYPES, AV2_LANE_FEATURES,
-                    ScenarioGraph, SceneLimits, build_av1_scene, build_av2_scene)
+from .scene_builder import ScenarioGraph, SceneLimits
 from proin_pyg.files import atomic_write_bytes, remove_stale_temporaries
 
 from .storage import SUFFIX, CorruptSceneError, encode_scene, load_scene, save_scene
@@ -800,9 +801,9 @@ class Argoverse1Dataset(ScenarioDataset):
         torch.Size([6, 20, 3])
     """
 
-    agent_types = list(AV1_AGENT_TYPES)
+    agent_types = list(av1.AGENT_TYPES)
     num_agent_types = 0  # OBJECT_TYPE is the role (AV / AGENT / OTHERS), not a class: not embedded (§IV-A)
-    lane_feature_names = list(AV1_LANE_FEATURES)
+    lane_feature_names = list(av1.LANE_FEATURES)
     num_hist = 20
     num_future = 30
     default_dilations = (1, 2, 4)
@@ -959,9 +960,9 @@ class Argoverse2Dataset(ScenarioDataset):
             :class:`Argoverse1Dataset` (``subset`` counts scenarios sorted by id).
     """
 
-    agent_types = list(AV2_AGENT_TYPES)
-    num_agent_types = len(AV2_AGENT_TYPES)  # the object types, embedded (§IV-A)
-    lane_feature_names = list(AV2_LANE_FEATURES)
+    agent_types = list(av2.OBJECT_TYPES)
+    num_agent_types = len(av2.OBJECT_TYPES)  # the object types, embedded (§IV-A)
+    lane_feature_names = list(av2.LANE_FEATURES)
     num_hist = 50
     num_future = 60
     default_dilations = (1, 2, 4, 8)

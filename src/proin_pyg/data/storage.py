@@ -495,7 +495,7 @@ def _assemble(entries: list[list[Any]], values: list[Any], cls: type[HeteroData]
 
 
 def _scenario_graph() -> type[HeteroData]:
-    from proin_pyg.data.scene import ScenarioGraph
+    from proin_pyg.data.scene_builder import ScenarioGraph
 
     return ScenarioGraph
 
