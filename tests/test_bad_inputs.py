@@ -479,13 +479,13 @@ def test_caps_on_lane_nodes_and_relation_edges(pit_root: Path) -> None:
 
 def test_lowered_caps_apply_to_processed_scenes_without_rebuilding(pit_root: Path,
                                                                    monkeypatch) -> None:
-    import proin_pyg.data.datasets as datasets_mod
+    import proin_pyg.data.processing as processing
 
     sizes = _sizes(pit_root)
     small, big = sorted(PIT, key=lambda n: sizes[n][0])
     av1_dataset(pit_root)
     calls = []
-    monkeypatch.setattr(datasets_mod, "_process_one", lambda task: calls.append(task) or None)
+    monkeypatch.setattr(processing, "process_one", lambda task: calls.append(task) or None)
     ds = av1_dataset(pit_root, max_agents=sizes[small][0])
     assert ds.scenario_ids == [small] and calls == []  # from the recorded sizes
     assert skipped_problem(ds, big).startswith(f"{sizes[big][0]} agents, above the cap")

@@ -1,8 +1,7 @@
-"""The dataset card: the STATS tables of the dataset docstrings are those of the shared samples,
+"""The dataset card: the tables of docs/schema.md (Measured sizes) are those of the shared samples,
 and ``print(ds)`` / ``print(ds[0])`` say what a PyG user needs to know."""
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import pytest
@@ -11,15 +10,17 @@ from torch_geometric.data.summary import Summary
 from proin_pyg.data import Argoverse1Dataset, Argoverse2Dataset, InteractionGraph, ScenarioDataset
 
 
+SCHEMA = Path(__file__).resolve().parents[1] / "docs" / "schema.md"
+
+
 def stats_table(cls: type) -> dict[str, dict[str, str]]:
-    """{split: {row name: value}} of the ``**STATS**`` table of ``cls``' docstring."""
-    doc = cls.__doc__.split("**STATS**", 1)[1]
-    lines = [line.strip() for line in doc.splitlines()]
-    rules = [i for i, line in enumerate(lines) if line.startswith("====")]
-    header = re.split(r"\s{2,}", lines[rules[0] + 1])
+    """{split: {row name: value}} of the table of ``cls`` in docs/schema.md (Measured sizes)."""
+    section = SCHEMA.read_text().split(f"### {cls.__name__}\n", 1)[1].split("\n#", 1)[0]
+    lines = [[cell.strip() for cell in line.strip().strip("|").split("|")]
+             for line in section.splitlines() if line.startswith("|") and not line.startswith("|---")]
+    header, body = lines[0], lines[1:]
     table: dict[str, dict[str, str]] = {split: {} for split in header[1:]}
-    for line in lines[rules[1] + 1:rules[2]]:
-        name, *values = re.split(r"\s{2,}", line)
+    for name, *values in body:
         for split, value in zip(header[1:], values, strict=True):
             table[split][name] = value
     return table

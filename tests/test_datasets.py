@@ -16,7 +16,7 @@ from torch_geometric.data import HeteroData
 from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import Compose
 
-import proin_pyg.data.datasets as datasets_mod
+import proin_pyg.data.processing as processing
 import proin_pyg.data.storage as storage
 import proin_pyg.files as files
 from proin_pyg.data import (AV1_LANE_FEATURES, AddModeNodes, Argoverse1Dataset, Argoverse2Dataset,
@@ -56,13 +56,13 @@ def av1(root: Path, av1_root: Path, **kwargs) -> Argoverse1Dataset:
 def count_calls(monkeypatch) -> list[str]:
     """Record the raw paths processed (serial processing calls the module-level function)."""
     calls: list[str] = []
-    original = datasets_mod._process_one
+    original = processing.process_one
 
     def spy(task):
         calls.append(Path(task[1]).stem)
         return original(task)
 
-    monkeypatch.setattr(datasets_mod, "_process_one", spy)
+    monkeypatch.setattr(processing, "process_one", spy)
     return calls
 
 

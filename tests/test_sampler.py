@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import proin_pyg.data.datasets as datasets_mod
+import proin_pyg.data.processing as processing
 from proin_pyg.data import Argoverse2Dataset, ScenarioDataModule
 from proin_pyg.data.sampler import BudgetBatchSampler
 
@@ -68,8 +69,8 @@ def test_worker_counts_are_capped_by_the_usable_cpus(av2_small: Path, monkeypatc
     """Issue 23 item 13: a config's 4 workers on a machine with fewer CPUs."""
     monkeypatch.setattr(datasets_mod.os, "sched_getaffinity", lambda pid: {0}, raising=False)
     pools = []
-    original = datasets_mod._pool_map
-    monkeypatch.setattr(datasets_mod, "_pool_map", lambda tasks, n: pools.append(n) or original(tasks, n))
+    original = processing.pool_map
+    monkeypatch.setattr(processing, "pool_map", lambda tasks, n: pools.append(n) or original(tasks, n))
     dm = ScenarioDataModule(dataset_class="av2", root=str(av2_small), batch_size=2, num_workers=4,
                             process_workers=4, train_split=None, test_split=None)
     dm.setup("validate")

@@ -29,7 +29,8 @@ from torch.utils.data import DataLoader, Sampler
 from torch_geometric.transforms import BaseTransform, Compose
 
 from .collate import collate_scenes
-from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset, capped_workers
+from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
+from .processing import SKIPPED_FILE, capped_workers
 from .sampler import BudgetBatchSampler
 from .scene_builder import SceneLimits
 from .transforms import AddModeNodes, InteractionGraph, RandomFlip, RandomHistoryMask
@@ -162,8 +163,6 @@ _STAGE_SPLITS: dict[str | None, tuple[str, ...]] = {
 def _nonempty(dataset: ScenarioDataset, stage: str) -> ScenarioDataset:
     """``dataset``, or ``ValueError`` saying why a stage has nothing to work on."""
     if len(dataset) == 0:
-        from .datasets import SKIPPED_FILE
-
         raise ValueError(f"{dataset.raw_dir}: no scene to {stage} on: every one of its "
                          f"{len(dataset.raw_file_names)} inputs was skipped as bad (reasons in "
                          f"{os.path.join(dataset.processed_dir, SKIPPED_FILE)})")

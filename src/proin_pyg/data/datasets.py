@@ -1,4 +1,7 @@
-"""Argoverse 1 / 2 motion-forecasting datasets over the official folder layouts.
+"""Argoverse 1 / 2 motion-forecasting datasets over the official folder layouts, and their base
+class :class:`ScenarioDataset` (a new dataset: a subclass naming its layout and its builder). The
+engine that processes them (pool, skip ledger, input records, hashes) is
+:mod:`~proin_pyg.data.processing`.
 
 Each scenario is processed once into one compact file (:mod:`proin_pyg.data.storage`) under
 ``root/processed/<split>-<hash>/`` (or ``processed_root/<split>-<hash>/``, so that a read-only data
@@ -32,14 +35,10 @@ import functools
 import hashlib
 import json
 import logging
-import multiprocessing as mp
 import os
-import pickle
-import re
 import shutil
 import sys
 import time
-from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -56,196 +55,18 @@ from .errors import LimitError, ScenarioError
 from .scene_builder import ScenarioGraph, SceneLimits
 from proin_pyg.files import atomic_write_bytes, remove_stale_temporaries
 
-from .storage import SUFFIX, CorruptSceneError, encode_scene, load_scene, save_scene
+from . import processing
+from .processing import (ARGS_FILE, INPUTS_FILE, MAP_FILE_PATTERNS, SKIPPED_FILE,
+                         STORAGE_VERSION, capped_workers, file_sha1, file_stamp, input_stamp,
+                         map_files_identity, scene_sizes, stem_key, transform_key, usable_cpus)
+from .storage import SUFFIX, CorruptSceneError, load_scene
 from .transforms import transform_fresh
 
 log = logging.getLogger(__name__)
 
-STORAGE_VERSION = 2  # .scene format 2: length + checksum in the header
-SKIPPED_FILE = "skipped.json"
-ARGS_FILE = "args.json"
-#: {scenario name: [input stamp, agents, lane nodes, stored edges, largest relation's edges, its
-#: name]}: each scene's input as it was when the scene was built, and the scene's sizes.
-INPUTS_FILE = "inputs.json"
-
-
-def usable_cpus() -> int:
-    """CPUs this process may run on (its affinity mask, else ``os.cpu_count()``; at least 1)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
-
-
-def capped_workers(requested: int) -> int:
-    """``requested`` worker processes, at most :func:`usable_cpus` (a config's value is a cap:
-    more processes than CPUs only add memory and PyTorch's warning)."""
-    return min(int(requested), usable_cpus()) if requested > 0 else 0
-
-
-def input_stamp(raw: str) -> list:
-    """What identifies the state of a raw input without reading it: [size, mtime_ns] of a file
-    (AV1 CSV), or [[name, size, mtime_ns], ...] of the files in a scenario folder (AV2 parquet and
-    map JSON); None when it is missing. A scene is rebuilt when its input's stamp changes."""
-    try:
-        if not os.path.isdir(raw):
-            st = os.stat(raw)
-            return [st.st_size, st.st_mtime_ns]
-        with os.scandir(raw) as entries:
-            found = [(e.name, e.stat()) for e in entries if e.is_file()]
-    except OSError:
-        return None  # type: ignore[return-value]
-    return [[name, st.st_size, st.st_mtime_ns] for name, st in sorted(found)]
-
-
-def scene_sizes(data: ScenarioGraph) -> list:
-    """[agents, lane nodes, stored edges, largest relation's edges, its name] of a scene."""
-    counts = {f"relation ({', '.join(et)})": int(data[et].edge_index.shape[1])
-              for et in data.edge_types if "edge_index" in data[et]}
-    largest = max(counts, key=counts.get, default="")
-    agents = data["agent"].num_nodes if "agent" in data.node_types else 0
-    lanes = data["lane"].num_nodes if "lane" in data.node_types else 0
-    return [int(agents or 0), int(lanes or 0), sum(counts.values()), counts.get(largest, 0), largest]
-
-
-_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
-
-
-def transform_key(transform: Callable | None) -> str | None:
-    """What identifies a ``pre_transform`` in the processed folder's hash.
-
-    Its ``repr`` alone is not enough: the default one holds a memory address (a new folder every
-    run), and two instances with other settings may share one (PyG's ``ToUndirected(merge=True)``
-    and ``merge=False``). So the key is the repr without addresses plus the SHA-1 of the pickled
-    transform (class path and settings). A transform that cannot be pickled is keyed by its repr
-    when that holds no address, and refused otherwise (a lambda or a local function).
-
-    Raises:
-        ValueError: naming the transform, when it cannot be keyed.
-    """
-    if transform is None:
-        return None
-    text = repr(transform)
-    try:
-        state = pickle.dumps(transform, protocol=4)
-    except Exception as exc:  # lambdas, local functions, open files, locks ...
-        if _ADDRESS.search(text) or "<lambda>" in text or "<locals>" in text:
-            raise ValueError(
-                f"pre_transform {text} cannot identify its processed folder: its repr does not "
-                f"state its settings and it cannot be pickled ({type(exc).__name__}: {exc}); use "
-                "a module-level function or a picklable transform class") from None
-        return text
-    return f"{_ADDRESS.sub('', text)} #{hashlib.sha1(state).hexdigest()[:16]}"
-
-
-# ----------------------------------------------------------------------------------------------
-# processing one scenario (module level: runs in pool workers)
-
-
-def _init_worker() -> None:
-    """Pool initializer: one torch thread per process (the pool provides the parallelism)."""
-    torch.set_num_threads(1)
-
-
-def _process_one(task: tuple[Callable[..., ScenarioGraph], str, str, dict[str, Any],
-                             Callable | None]) -> tuple[str, str | None, int, float, tuple | None,
-                                                        list | None]:
-    """Build, pre-transform and save one scenario.
-
-    Returns:
-        (raw path, problem or None when processed, bytes written, seconds, the fault of a skip:
-        (kind ``"input"`` / ``"map"`` / ``"limit"``, the file at fault) or None, the scene's
-        :data:`INPUTS_FILE` record or None).
-
-    Raises:
-        OSError: ``ENOSPC`` naming the scene file and its size when the disk is full.
-    """
-    build, raw, out, kwargs, pre_transform = task
-    start = time.perf_counter()
-    stamp = input_stamp(raw)  # before reading: an edit during the build is seen at the next open
-    try:
-        data = build(raw, **kwargs)
-    except ScenarioError as exc:
-        return raw, _problem(raw, exc), 0, time.perf_counter() - start, (exc.kind, exc.path), None
-    except Exception as exc:  # a bug, not a bad input: fail, naming the file
-        raise RuntimeError(f"{raw}: processing failed: {type(exc).__name__}: {exc}") from exc
-    if pre_transform is not None:
-        data = pre_transform(data)
-    try:
-        nbytes = save_scene(data, out)
-    except OSError as exc:
-        if exc.errno != errno.ENOSPC:
-            raise
-        raise OSError(errno.ENOSPC, f"no space left on the device of {out} to write "
-                                    f"{len(encode_scene(data))} bytes") from None
-    return raw, None, nbytes, time.perf_counter() - start, None, [stamp, *scene_sizes(data)]
-
-
-def _stamp(path: str) -> list[int] | None:
-    """[size, mtime_ns] of a file or folder (None when missing): a skip is retried once its
-    file at fault has a different stamp (fixed, replaced, or created)."""
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
-    return [st.st_size, st.st_mtime_ns]
-
-
-def _problem(raw: str, exc: ScenarioError) -> str:
-    """The skip problem of ``raw``: prefixed with the file at fault when that is another one
-    (a map file, the parquet inside a scenario folder)."""
-    if os.path.abspath(exc.path) == os.path.abspath(raw):
-        return exc.problem
-    return f"{exc.path}: {exc.problem}"
-
-
-_UUID = re.compile(r"[0-9a-f]{8}(-[0-9a-f]{4}){3}-[0-9a-f]{12}")
-
-
-def _reason(problem: str) -> str:
-    """A skip reason for counting: the problem with numbers and quoted values generalised (a file
-    named in front is reduced to its name, an AV2 scenario id in it to ``<id>``)."""
-    head, sep, rest = problem.partition(": ")
-    if sep and os.sep in head:
-        problem = _UUID.sub("<id>", os.path.basename(head)) + sep + rest
-    text = re.sub(r"'[^']*'|\"[^\"]*\"|\[[^\]]*\]", "...", problem)
-    return re.sub(r"\d+(\.\d+)?", "N", text)
-
-
-MAP_FILE_PATTERNS = ("pruned_argoverse_*_vector_map.xml", "*_halluc_bbox_table.npy",
-                     "*_tableidx_to_laneid_map.json")
-_FILE_HASHES: dict[tuple[str, int, int], str] = {}
-
-
-def file_sha1(path: Path) -> str:
-    """SHA-1 of a file's content, memoised per process on (resolved path, size, mtime_ns)."""
-    st = path.stat()
-    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
-    digest = _FILE_HASHES.get(key)
-    if digest is None:
-        h = hashlib.sha1()
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 22), b""):
-                h.update(block)
-        digest = _FILE_HASHES[key] = h.hexdigest()
-    return digest
-
-
-def map_files_identity(map_dir: str | os.PathLike) -> dict[str, str]:
-    """{file name: content SHA-1} of the AV1 map files the readers use in ``map_dir``.
-
-    Names and contents, not the folder's path: a dataset moved with its maps keeps its processed
-    files; another map folder with other contents (or a map file edited in place) gets new ones.
-    """
-    folder = Path(map_dir)
-    files = sorted({p for pattern in MAP_FILE_PATTERNS for p in folder.glob(pattern) if p.is_file()})
-    return {p.name: file_sha1(p) for p in files}
-
-
-def _stem_key(name: str) -> tuple[int, int | str]:
-    """Numeric stems first in numeric order (AV1 ``2645.csv``), then the others by name."""
-    return (0, int(name)) if name.isdigit() else (1, name)
-
+__all__ = ["ARGS_FILE", "INPUTS_FILE", "MAP_FILE_PATTERNS", "SKIPPED_FILE", "STORAGE_VERSION",
+           "Argoverse1Dataset", "Argoverse2Dataset", "ScenarioDataset", "capped_workers", "file_sha1",
+           "input_stamp", "map_files_identity", "scene_sizes", "transform_key", "usable_cpus"]
 
 # ----------------------------------------------------------------------------------------------
 # datasets
@@ -391,7 +212,7 @@ class ScenarioDataset(Dataset):
         raw = self.raw_path(idx)
         log.warning("%s; rebuilding it from %s", err, raw)
         build, kwargs = self._build_args()
-        _, problem, *_ = _process_one((build, raw, str(err.path), kwargs, self.pre_transform))
+        _, problem, *_ = processing.process_one((build, raw, str(err.path), kwargs, self.pre_transform))
         if problem is not None:
             raise RuntimeError(f"{err}; rebuilding it from {raw} failed: {problem}") from err
         return load_scene(err.path, ScenarioGraph)
@@ -553,7 +374,7 @@ class ScenarioDataset(Dataset):
                 if problem is not None:
                     new_skipped[name] = problem
                     capped += 1
-                    self.skip_causes[name] = {"kind": "limit", "file": raw, "stamp": _stamp(raw),
+                    self.skip_causes[name] = {"kind": "limit", "file": raw, "stamp": file_stamp(raw),
                                               "limits": self.limits.as_dict()}
         if changed:
             self._say(f"{type(self).__name__}[{self.split}]: {len(changed)} scenes whose input "
@@ -561,26 +382,12 @@ class ScenarioDataset(Dataset):
         return bool(changed or adopted), capped
 
     def _read_records(self) -> dict[str, list]:
-        path = Path(self.processed_dir) / INPUTS_FILE
-        try:
-            doc = json.loads(path.read_text())
-        except FileNotFoundError:
-            return {}
-        except (OSError, ValueError) as exc:
-            log.warning("%s: unreadable (%s); the processed scenes get their inputs' stamps anew",
-                        path, exc)
-            return {}
-        return doc.get("scenes", {}) if isinstance(doc, dict) else {}
+        return processing.read_records(self.processed_dir)
 
     def _write_records(self) -> None:
-        """Write :data:`INPUTS_FILE`, merged with the records another process may have written
-        since this one read them (a record lost in a race only means that scene gets its input's
-        stamp at the next open)."""
-        names = {self._name(raw) for raw in self._raw}
-        merged = {k: v for k, v in self._read_records().items() if k not in names}
-        merged.update(self.records)
-        atomic_write_bytes(Path(self.processed_dir) / INPUTS_FILE,
-                           json.dumps({"version": 1, "scenes": merged}, separators=(",", ":")).encode())
+        """Write :data:`INPUTS_FILE` (:func:`~proin_pyg.data.processing.write_records`)."""
+        processing.write_records(self.processed_dir, {self._name(raw) for raw in self._raw},
+                                 self.records)
 
     def _run(self, todo: list[str], out_dir: Path) -> dict[str, str]:
         """Process ``todo``; returns {scenario name: problem} of the skipped ones."""
@@ -605,8 +412,8 @@ class ScenarioDataset(Dataset):
                     raise ScenarioError(raw, problem)
                 skipped[self._name(raw)] = problem
                 kind, file = fault
-                self.skip_causes[self._name(raw)] = {"kind": kind, "file": file, "stamp": _stamp(file),
-                                                     "input": raw, "input_stamp": _stamp(raw)}
+                self.skip_causes[self._name(raw)] = {"kind": kind, "file": file, "stamp": file_stamp(file),
+                                                     "input": raw, "input_stamp": file_stamp(raw)}
                 if kind == "limit":
                     self.skip_causes[self._name(raw)]["limits"] = self.limits.as_dict()
         except OSError as exc:
@@ -626,56 +433,24 @@ class ScenarioDataset(Dataset):
         return skipped
 
     def _results(self, tasks: list[tuple]) -> Any:
-        """Iterator over :func:`_process_one` results, in a pool when ``num_workers`` > 0."""
-        workers = capped_workers(self.num_workers)
-        if workers <= 0 or len(tasks) == 1:
-            return map(_process_one, tasks)
-        if _START_METHOD == "fork" and len(tasks) >= 8 * workers:
-            self._warm_caches()  # parsed once here, inherited by every forked worker
-        return _pool_map(tasks, workers)
+        """:func:`~proin_pyg.data.processing.results`: in a pool when ``num_workers`` > 0."""
+        return processing.results(tasks, self.num_workers, self._warm_caches)
 
     def _warm_caches(self) -> None:
         """Load shared per-process inputs (AV1 city maps) before forking workers."""
 
     def _read_skipped(self) -> dict[str, str]:
-        """The recorded skips whose cause still holds: a skip is dropped (so retried) when the file
-        at fault (the input, or the map file) or the scenario's own input changed since (a CSV whose
-        city has no map is fixed in the CSV); ``name`` skips are found anew."""
-        path = Path(self.processed_dir) / SKIPPED_FILE
-        if not path.exists():
-            return {}
-        doc = json.loads(path.read_text())
-        causes = doc.get("causes", {})
-        def holds(cause: dict[str, Any]) -> bool:
-            if cause["kind"] == "limit" and cause.get("limits") != self.limits.as_dict():
-                return False  # other caps: tried again
-            return cause["kind"] == "name" or (
-                _stamp(cause["file"]) == cause["stamp"]
-                and ("input" not in cause or _stamp(cause["input"]) == cause["input_stamp"]))
-
-        kept = {name: problem for name, problem in doc["files"].items()
-                if name not in causes or holds(causes[name])}
-        self.skip_causes = {name: causes[name] for name in kept if name in causes}
-        self._skips_changed = len(kept) != len(doc["files"])
+        """The recorded skips whose cause still holds (:func:`~proin_pyg.data.processing.read_skipped`)."""
+        kept, self.skip_causes, self._skips_changed = processing.read_skipped(self.processed_dir,
+                                                                              self.limits)
         return kept
 
     def _write_skipped(self) -> None:
-        counts = Counter(_reason(p) for p in self.skipped.values())
-        kinds = Counter(self.skip_causes.get(name, {}).get("kind", "input") for name in self.skipped)
-        order = sorted(self.skipped, key=_stem_key)
-        doc = {"count": len(self.skipped), "by_reason": dict(counts.most_common()),
-               "by_kind": dict(kinds.most_common()),
-               "files": {name: self.skipped[name] for name in order},
-               "causes": {name: self.skip_causes[name] for name in order if name in self.skip_causes}}
-        atomic_write_bytes(Path(self.processed_dir) / SKIPPED_FILE,
-                           json.dumps(doc, indent=1).encode())
+        processing.write_skipped(self.processed_dir, self.skipped, self.skip_causes)
 
     def _report(self, skipped: dict[str, str], total: int) -> None:
-        counts = Counter(_reason(p) for p in skipped.values())
-        lines = [f"{type(self).__name__}[{self.split}]: skipped {len(skipped)} of {total} inputs "
-                 f"(listed in {Path(self.processed_dir) / SKIPPED_FILE}):"]
-        lines += [f"  {n:6d}  {reason}" for reason, n in counts.most_common()]
-        self._say("\n".join(lines))
+        self._say(processing.skip_report(f"{type(self).__name__}[{self.split}]", skipped, total,
+                                         self.processed_dir))
 
     def _say(self, text: str, warn: bool = True) -> None:
         """Log ``text`` (a warning, else info) and print it to stderr when ``log``."""
@@ -683,17 +458,6 @@ class ScenarioDataset(Dataset):
             log.log(logging.WARNING if warn else logging.INFO, text)
         if self.log:
             print(text, file=sys.stderr)
-
-
-_START_METHOD = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-
-
-def _pool_map(tasks: list[tuple], num_workers: int) -> Any:
-    """Yield :func:`_process_one` results from a process pool (closed when exhausted)."""
-    ctx = mp.get_context(_START_METHOD)
-    chunk = max(1, min(16, len(tasks) // (4 * num_workers)))
-    with ctx.Pool(num_workers, initializer=_init_worker) as pool:
-        yield from pool.imap_unordered(_process_one, tasks, chunksize=chunk)
 
 
 _AV1_HELP = """\
@@ -753,28 +517,7 @@ class Argoverse1Dataset(ScenarioDataset):
     ``HeteroConv`` apply directly; :class:`~proin_pyg.data.FlattenHistory` gives the agents a
     2-D ``x`` [N, 60].
 
-    **STATS** of the real samples in ``../shared/data/argoverse1`` with ``InteractionGraph()``
-    (means per scene; PyG's ``ds.get_summary()`` computes them; the map files there are
-    reconstructed from the real centerlines, so the lane counts differ from the official map's):
-
-    ==========================  ====================  ====================
-    split                       forecasting_sample    train
-    ==========================  ====================  ====================
-    scenes                      5                     12
-    agent nodes                 14.6                  18.3
-    lane nodes                  1000.8                1176.0
-    (lane, pre_1, lane)         1000.2                1181.8
-    (lane, suc_1, lane)         1000.2                1181.8
-    (lane, pre_2, lane)         999.6                 1187.7
-    (lane, suc_2, lane)         999.6                 1187.7
-    (lane, pre_4, lane)         998.4                 1199.3
-    (lane, suc_4, lane)         998.4                 1199.3
-    (lane, left, lane)          372.4                 297.0
-    (lane, right, lane)         363.4                 282.8
-    (lane, to, agent)           741.6                 1827.2
-    (agent, to, agent)          216.8                 417.0
-    (agent, to, lane)           202.2                 361.8
-    ==========================  ====================  ====================
+    Per-scene statistics of the real samples: ``docs/schema.md`` (Measured sizes).
 
     Args:
         root (str): dataset root holding ``<split>/data/*.csv``; processed files go to
@@ -840,7 +583,7 @@ class Argoverse1Dataset(ScenarioDataset):
             fail(f"no *_vector_map.xml in map folder {maps}")
 
     def _raw_items(self) -> list[str]:
-        files = sorted(Path(self.raw_dir).glob("*.csv"), key=lambda p: _stem_key(p.stem))
+        files = sorted(Path(self.raw_dir).glob("*.csv"), key=lambda p: stem_key(p.stem))
         return [str(p) for p in files]
 
     def config(self) -> dict[str, Any]:
@@ -927,29 +670,7 @@ class Argoverse2Dataset(ScenarioDataset):
     ``to_hetero`` / ``HeteroConv`` are as for :class:`Argoverse1Dataset`;
     :class:`~proin_pyg.data.FlattenHistory` gives the agents a 2-D ``x`` [N, 150].
 
-    **STATS** of the real samples in ``../shared/data/argoverse2`` with ``InteractionGraph()``
-    (means per scene; PyG's ``ds.get_summary()`` computes them):
-
-    ==========================  ==========  ==========  ==========
-    split                       train       val         test
-    ==========================  ==========  ==========  ==========
-    scenes                      16          6           1
-    agent nodes                 19.2        26.5        10.0
-    lane nodes                  518.6       553.5       927.0
-    (lane, pre_1, lane)         522.1       557.0       931.0
-    (lane, suc_1, lane)         522.1       557.0       931.0
-    (lane, pre_2, lane)         525.6       560.5       935.0
-    (lane, suc_2, lane)         525.6       560.5       935.0
-    (lane, pre_4, lane)         532.6       567.5       943.0
-    (lane, suc_4, lane)         532.6       567.5       943.0
-    (lane, pre_8, lane)         546.6       581.5       959.0
-    (lane, suc_8, lane)         546.6       581.5       959.0
-    (lane, left, lane)          121.3       120.0       450.0
-    (lane, right, lane)         121.5       120.0       450.0
-    (lane, to, agent)           654.6       576.3       2002.0
-    (agent, to, agent)          392.5       787.7       72.0
-    (agent, to, lane)           215.2       315.3       248.0
-    ==========================  ==========  ==========  ==========
+    Per-scene statistics of the real samples: ``docs/schema.md`` (Measured sizes).
 
     Args:
         root (str): dataset root holding ``<split>/<scenario_id>/``; processed files go to
