@@ -16,7 +16,7 @@ from torch_geometric.data import HeteroData
 from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import Compose
 
-import proin_pyg.data.datasets as datasets_mod
+import proin_pyg.data.processing as processing
 import proin_pyg.data.storage as storage
 import proin_pyg.files as files
 from proin_pyg.data import (AV1_LANE_FEATURES, AddModeNodes, Argoverse1Dataset, Argoverse2Dataset,
@@ -56,13 +56,13 @@ def av1(root: Path, av1_root: Path, **kwargs) -> Argoverse1Dataset:
 def count_calls(monkeypatch) -> list[str]:
     """Record the raw paths processed (serial processing calls the module-level function)."""
     calls: list[str] = []
-    original = datasets_mod._process_one
+    original = processing.process_one
 
     def spy(task):
         calls.append(Path(task[1]).stem)
         return original(task)
 
-    monkeypatch.setattr(datasets_mod, "_process_one", spy)
+    monkeypatch.setattr(processing, "process_one", spy)
     return calls
 
 
@@ -89,6 +89,27 @@ def test_av1_processing_order_and_attributes(av1_tmp: Path, av1_root: Path) -> N
     other = av1(av1_tmp, av1_root, dilations=(1, 2))
     assert other.processed_dir != ds.processed_dir  # preprocessing args hashed into the folder
     assert ("lane", "pre_4", "lane") not in other[0].edge_types
+
+
+def test_processed_folder_names_are_those_of_earlier_versions(tmp_path: Path, av1_root: Path,
+                                                              av2_root: Path) -> None:
+    """Moving code between modules (issue 27) keeps every processed folder's name: the hashes
+    below are those the code before the move gave, with and without pickled pre_transforms (whose
+    class paths are part of the hash)."""
+    from proin_pyg.data import RandomHistoryMask
+
+    data = tmp_path / "av1" / "train" / "data"
+    data.mkdir(parents=True)
+    shutil.copy(av1_root / "forecasting_sample" / "data" / "2645.csv", data)
+    folder = sorted((av2_root / "train").iterdir())[0]
+    shutil.copytree(folder, tmp_path / "av2" / "train" / folder.name)
+    pre = Compose([RandomHistoryMask(0.0), InteractionGraph(), AddModeNodes(6)])
+    assert Path(av1(tmp_path / "av1", av1_root).processed_dir).name == "train-5299db8ece"
+    assert Path(av1(tmp_path / "av1", av1_root, pre_transform=pre).processed_dir).name == "train-d3acd95e84"
+    av2 = tmp_path / "av2"
+    assert Path(Argoverse2Dataset(av2, "train", log=False).processed_dir).name == "train-50e0c029bd"
+    assert Path(Argoverse2Dataset(av2, "train", log=False, pre_transform=InteractionGraph()
+                                  ).processed_dir).name == "train-15d9aaaccd"
 
 
 def test_resumable(av1_tmp: Path, av1_root: Path, monkeypatch) -> None:
@@ -348,6 +369,48 @@ def test_batching_invariance(av1_tmp: Path, av1_root: Path) -> None:
         [ds[i]["mode"].num_nodes for i in range(3)]))
     expected = torch.cat([ds[i]["mode"].agent_index for i in range(3)]) + offsets
     assert torch.equal(batch["mode"].agent_index, expected)
+
+
+_NEW_DATASET = """
+from proin_pyg.data import Argoverse2Dataset
+
+
+class TaggedDataset(Argoverse2Dataset):
+    def __init__(self, root, split, tag: str = "", **kwargs):
+        self.tag = tag
+        super().__init__(root, split, **kwargs)
+"""
+
+
+def test_datamodule_passes_dataset_kwargs_to_a_new_dataset_class(av2_tmp: Path, tmp_path: Path,
+                                                                 monkeypatch) -> None:
+    """Issue 27: a new dataset is a dataset class (here one file) and a config; the data module
+    passes ``dataset_kwargs`` through without knowing the class."""
+    (tmp_path / "my_dataset.py").write_text(_NEW_DATASET)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    dm = ScenarioDataModule(dataset_class="my_dataset.TaggedDataset", root=str(av2_tmp), batch_size=2,
+                            train_split=None, test_split=None, dataset_kwargs={"tag": "mine"})
+    dm.setup("validate")
+    assert dm.dataset("val").tag == "mine" and len(dm.dataset("val")) == 2
+
+
+def test_datamodule_checks_dataset_kwargs_against_the_class(av1_root: Path) -> None:
+    maps = str(av1_root / "map_files")
+    kwargs = ScenarioDataModule(dataset_class="av1", dataset_kwargs={"map_dir": maps}
+                                )._dataset_kwargs("train", None, None)
+    assert kwargs["map_dir"] == maps and kwargs["root"] == "data/argoverse1"
+    assert ScenarioDataModule(dataset_class="av1", map_dir=maps)._dataset_kwargs("train", None, None
+                                                                               )["map_dir"] == maps
+    assert ScenarioDataModule(dataset_class="av1")._dataset_kwargs("train", None, None)["map_dir"] is None
+    # map_dir names AV1's map folder: another dataset class ignores it, as before
+    assert "map_dir" not in ScenarioDataModule(dataset_class="av2", map_dir=maps
+                                               )._dataset_kwargs("train", None, None)
+    with pytest.raises(ValueError, match="dataset_kwargs.bogus: Argoverse2Dataset takes no argument"):
+        ScenarioDataModule(dataset_class="av2", dataset_kwargs={"bogus": 1})
+    with pytest.raises(ValueError, match="dataset_kwargs.crop: the data module sets crop itself"):
+        ScenarioDataModule(dataset_class="av2", dataset_kwargs={"crop": 50.0})
+    with pytest.raises(ValueError, match="disagree: set it once"):
+        ScenarioDataModule(dataset_class="av1", map_dir=maps, dataset_kwargs={"map_dir": "/elsewhere"})
 
 
 def test_datamodule(av2_tmp: Path) -> None:
