@@ -13,7 +13,9 @@ from torch_geometric.loader import DataLoader
 from graphs import needs_cpu_bf16_lstm, random_scene
 from proin_pyg.nn import InteractionBlock, InteractionConv, LaneConv, ProIn
 from proin_pyg.nn.interaction import repeat_targets
-from proin_pyg.nn.kernels import interaction_block, lane_conv
+from proin_pyg.nn.kernels import (FusedInteractionBlock, FusedInteractionConv, FusedLaneConv,
+                                  FusedLaneConvs, backend_of, interaction_block, lane_conv,
+                                  set_backend)
 from proin_pyg.nn.kernels.laneconv import adjacency
 from proin_pyg.nn.kernels.sparse import EdgeSet, LaneAdjacency, SparseOp, spmm
 from proin_pyg.nn.laneconv import lane_relations, stack_relations
@@ -113,8 +115,18 @@ def test_state_dict_is_shared_between_backends():
     with torch.no_grad():
         torch.testing.assert_close(fused(data).traj, ref(data).traj, rtol=1e-4, atol=1e-4)
     assert fused.init_args["kernels"] == "fused"
+    twins = (FusedInteractionConv, FusedInteractionBlock, FusedLaneConv, FusedLaneConvs)
+    assert not any(isinstance(m, twins) for m in ref.modules())
+    classes = [type(m) for m in fused.modules()]
+    assert {c for c in classes if c in twins} == set(twins)  # every layer kind has its twin
     ref.set_kernels("fused")
-    assert all(m.kernels == "fused" for m in ref.modules() if hasattr(m, "kernels"))
+    assert [type(m) for m in ref.modules()] == classes
+    assert all(backend_of(m) == "fused" for m in ref.modules() if isinstance(m, twins))
+    ref.set_kernels("auto")
+    assert all(backend_of(m) == "auto" for m in ref.modules() if isinstance(m, twins))
+    ref.set_kernels("reference")  # and back: the reference classes, no backend left behind
+    assert not any(isinstance(m, twins) or "backend" in vars(m) for m in ref.modules())
+    assert list(ref.state_dict()) == list(fused.state_dict())
     with pytest.raises(ValueError, match="kernels"):
         ProIn(kernels="fast")
 
@@ -262,7 +274,7 @@ def test_fused_layers_match_reference_gradients_in_float64(device: str):
     ea = torch.randn(120, 2, dtype=torch.double, device=device) * 5
     grads, outs = [], []
     for kernels in ("fused", "reference"):
-        conv.kernels = kernels
+        set_backend(conv, kernels)
         out, alpha = conv(x_src, x_dst, ei, ea, return_attention=True)
         outs.append((out, alpha))
         grads.append(torch.autograd.grad(out.square().sum(), [x_src, x_dst, *conv.parameters()]))
@@ -478,7 +490,7 @@ def test_float16_sums_keep_a_target_without_edges_finite(monkeypatch: pytest.Mon
     monkeypatch.setattr(EdgeSet, "scatter_sum", lambda self, msg: scatter_sum(self, msg).to(msg.dtype))
     outs = {}
     for kernels in ("reference", "fused"):
-        conv.kernels = kernels
+        set_backend(conv, kernels)
         with torch.autocast("cpu", dtype=torch.float16):
             out, alpha = conv(x_src, x_dst, edge_index, attr, return_attention=True)
         assert torch.isfinite(out).all() and torch.isfinite(alpha).all(), kernels

@@ -10,6 +10,7 @@ from torch_geometric.utils import scatter
 
 from graphs import random_scene
 from proin_pyg.nn import InteractionConv, LaneConv, ProIn, ProInOutput
+from proin_pyg.nn.kernels import set_backend
 from proin_pyg.nn.laneconv import lane_relations, stack_relations
 
 HID = 32
@@ -197,7 +198,7 @@ def _per_target_loop(conv: InteractionConv, x_src, x_dst, ei, ea):
 def test_checkpointed_reference_layer_keeps_no_weights_after_backward():
     torch.manual_seed(0)
     conv = InteractionConv(4, 4, hidden=8, post="none", checkpoint=True)
-    conv.kernels = "reference"
+    set_backend(conv, "reference")
     x_src, x_dst = torch.randn(6, 4, requires_grad=True), torch.randn(3, 4)
     ei = torch.tensor([[0, 1, 2, 3, 4, 5], [0, 0, 1, 1, 2, 2]])
     out, alpha = conv(x_src, x_dst, ei, torch.randn(6, 2), return_attention=True)
@@ -211,7 +212,7 @@ def test_checkpointed_reference_layer_keeps_no_weights_after_backward():
 def test_interaction_matches_per_target_loop(src_dim, dst_dim, kernels):
     torch.manual_seed(0)
     conv = InteractionConv(src_dim, dst_dim, hidden=128, post="none")
-    conv.kernels = kernels
+    set_backend(conv, kernels)
     x_src, x_dst = torch.randn(30, src_dim), torch.randn(11, dst_dim)
     ei = torch.stack([torch.randint(0, 30, (200,)), torch.randint(0, 10, (200,))])  # node 10: none
     ea = torch.randn(200, 2) * 10
@@ -228,7 +229,7 @@ def test_interaction_hand_computed_weights(kernels):
     """One neighbour: α = 1, so a' = g W3 + a W2; two equal neighbours: α = 1/2 each."""
     torch.manual_seed(0)
     conv = InteractionConv(4, 4, hidden=8, post="none")
-    conv.kernels = kernels
+    set_backend(conv, kernels)
     x_src, x_dst = torch.randn(2, 4), torch.randn(2, 4)
     ei = torch.tensor([[0, 1, 1], [0, 1, 1]])  # target 0: source 0; target 1: source 1 twice
     ea = torch.tensor([[1.0, -2.0], [0.5, 0.5], [0.5, 0.5]])
@@ -247,7 +248,7 @@ def test_softmax_per_target_for_far_apart_targets(kernels):
     shifted per target, not by a max over all edges)."""
     torch.manual_seed(0)
     conv = InteractionConv(4, 4, hidden=8, post="none")
-    conv.kernels = kernels
+    set_backend(conv, kernels)
     x_src, x_dst = torch.randn(6, 4), torch.randn(2, 4)
     ei = torch.tensor([[0, 1, 2, 3, 4, 5], [0, 0, 0, 1, 1, 1]])
     ea = torch.randn(6, 2)
@@ -276,7 +277,7 @@ def test_laneconv_matches_per_relation_sum(kernels):
     torch.manual_seed(0)
     rels = lane_relations([1, 2])
     conv = LaneConv(16, len(rels), norm="none")
-    conv.kernels = kernels
+    set_backend(conv, kernels)
     x = torch.randn(20, 16)
     eis = {r: torch.randint(0, 20, (2, 15)) for r in rels if r != "left"}  # 'left' missing
     out = conv(x, *stack_relations(eis, rels))

@@ -2,9 +2,8 @@
 from .encoders import AgentEncoder, MapEncoder
 from .heads import Decoder, ModeBranches, ScoreHead, TrajectoryHead
 from .interaction import InteractionBlock, InteractionConv, repeat_targets
-from .kernels import KERNELS
 from .laneconv import LaneConv, LaneConvs, lane_relations, stack_relations
-from .proin import ProIn, ProInOutput
+from .proin import KERNELS, ProIn, ProInOutput
 
 __all__ = ["ProIn", "ProInOutput", "InteractionConv", "InteractionBlock", "LaneConv", "LaneConvs", "KERNELS", "repeat_targets", "AgentEncoder",
            "MapEncoder", "Decoder", "ModeBranches", "TrajectoryHead", "ScoreHead", "lane_relations",

@@ -1,7 +1,7 @@
 """Multi-modal decoder: K residual branches, M2A_m, K trajectory MLPs and the score head."""
 from __future__ import annotations
 
-from typing import Literal, Optional, Union, get_args
+from typing import Callable, Literal, Optional, Union, get_args
 
 import torch
 import torch.nn.functional as F
@@ -87,16 +87,18 @@ class Decoder(nn.Module):
         checkpoint: recompute M2A_m's per-edge activations in the backward pass.
         chunk_edges: edges per checkpointed range.
         detach_scores: which score-head inputs pass no gradient back (:data:`DetachScores`).
+        conv: M2A_m's layer factory (:class:`InteractionBlock`; ``None``: InteractionConv).
     """
 
     def __init__(self, hidden: int, num_modes: int, future_steps: int, m2a_layers: int,
                  zero_init: bool = False, checkpoint: bool = False,
-                 chunk_edges: int = 32768, detach_scores: Union[DetachScores, bool] = "none") -> None:
+                 chunk_edges: int = 32768, detach_scores: Union[DetachScores, bool] = "none",
+                 conv: Union[str, Callable[..., nn.Module], None] = None) -> None:
         super().__init__()
         self.detach_scores = detach_scores_mode(detach_scores)
         self.branches = ModeBranches(hidden, num_modes)
         self.m2a_m = (InteractionBlock(m2a_layers, hidden, hidden, hidden, zero_init=zero_init,
-                                       checkpoint=checkpoint, chunk_edges=chunk_edges)
+                                       checkpoint=checkpoint, chunk_edges=chunk_edges, conv=conv)
                       if m2a_layers > 0 else None)
         self.traj = TrajectoryHead(hidden, num_modes, future_steps)
         self.score = ScoreHead(hidden, future_steps)

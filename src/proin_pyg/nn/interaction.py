@@ -13,12 +13,15 @@ default, as LaneGCN's attention blocks):
 
     out = ReLU(a + Norm(Linear(ReLU(Norm(a')))))     Norm = LayerNorm by default
 
-``post="none"`` returns a' itself. This module is the definition; ``kernels="fused"`` runs the
-same parameters through :mod:`proin_pyg.nn.kernels.interaction` (docs/performance.md).
+``post="none"`` returns a' itself. This module is the definition and imports no backend: the fused
+subclasses in :mod:`proin_pyg.nn.kernels` override ``forward`` through the hook documented on each
+class, and :func:`proin_pyg.nn.kernels.set_backend` swaps them in (docs/performance.md).
 """
 from __future__ import annotations
 
-from typing import Optional
+import importlib
+import inspect
+from typing import Any, Callable, Optional, Union
 
 import torch
 import torch.nn.functional as F
@@ -27,7 +30,6 @@ from torch.utils.checkpoint import checkpoint
 from torch_geometric.nn import MessagePassing
 from torch_geometric.utils import softmax
 
-from . import kernels as _kernels
 from .mlp import MLP, make_norm
 
 
@@ -49,9 +51,13 @@ class InteractionConv(MessagePassing):
         chunk_edges: with ``checkpoint``, the fused kernels recompute target ranges of about this
             many edges each (the reference recomputes the whole layer at once).
 
-    Attributes:
-        kernels: ``"reference"`` (this class, through ``propagate``), ``"fused"`` or ``"auto"``
-            (see :func:`proin_pyg.nn.kernels.use_fused`); set by :class:`~proin_pyg.nn.ProIn`.
+    Backend hook: a subclass that computes eq. 3/4 another way (``FusedInteractionConv`` in
+    :mod:`proin_pyg.nn.kernels`) overrides :meth:`forward` only. It may read the parameters
+    ``w1``, ``w2``, ``w3`` (bias-free Linear), ``phi1``, ``phi2``, ``phi3``
+    (:class:`~proin_pyg.nn.mlp.MLP`: ``lin1``, ``norm``, ``lin2``, :meth:`~proin_pyg.nn.mlp.MLP.hidden`;
+    ``phi3.lin2`` has no bias) and the settings ``src_channels``, ``dst_channels``, ``hidden``,
+    ``checkpoint``, ``chunk_edges``; it computes a' and hands it to :meth:`finish`. These names are
+    the contract; nothing else of this class is.
     """
 
     def __init__(self, src_channels: int, dst_channels: int, hidden: int = 128, edge_dim: int = 2,
@@ -63,7 +69,6 @@ class InteractionConv(MessagePassing):
             raise ValueError(f"unknown post block {post!r} (use 'lanegcn' or 'none')")
         self.src_channels, self.dst_channels, self.hidden = src_channels, dst_channels, hidden
         self.checkpoint, self.chunk_edges = checkpoint, int(chunk_edges)
-        self.kernels = "reference"
         self.w1 = nn.Linear(dst_channels, hidden, bias=False)
         self.w2 = nn.Linear(dst_channels, hidden, bias=False)
         self.w3 = nn.Linear(hidden, hidden, bias=False)
@@ -96,11 +101,7 @@ class InteractionConv(MessagePassing):
             [Nd, D] (post="lanegcn") or [Nd, hidden] (post="none"); with ``return_attention`` also
             α [E, hidden] (input edge order), which sums to 1 over the edges of each target.
         """
-        if _kernels.use_fused(self.kernels, x_dst):
-            out, alpha = _kernels.interaction(self, x_src, x_dst, edge_index, edge_attr,
-                                              return_attention)
-        else:
-            out, alpha = self.attend(x_src, x_dst, edge_index, edge_attr)
+        out, alpha = self.attend(x_src, x_dst, edge_index, edge_attr)
         out = self.finish(out, x_dst)
         return (out, alpha) if return_attention else out
 
@@ -133,7 +134,8 @@ class InteractionConv(MessagePassing):
         return alpha * self.w3(g)
 
     def finish(self, out: Tensor, x_dst: Tensor) -> Tensor:
-        """The post block on a' [Nd, hidden] (identity for post="none")."""
+        """The post block on a' [Nd, hidden] (identity for post="none"): [Nd, D] or [Nd, hidden].
+        Part of the backend hook (class docstring)."""
         if self.post == "lanegcn":
             out = self.post_lin_norm(self.post_lin(F.relu(self.post_norm(out))))
             out = F.relu(out + x_dst)
@@ -174,34 +176,87 @@ def repeat_targets(edge_index: Tensor, edge_attr: Tensor, copies: int) -> tuple[
             edge_attr.repeat_interleave(copies, dim=0))
 
 
+#: the options :class:`InteractionBlock` offers to its layer factory, passed as keywords to the
+#: factory's parameters of these names (all of them to one that takes ``**kwargs``)
+LAYER_OPTIONS = ("edge_dim", "norm", "num_groups", "zero_init", "checkpoint", "chunk_edges")
+
+
+def layer_options(conv: Callable[..., nn.Module], options: dict[str, Any]) -> dict[str, Any]:
+    """The entries of ``options`` that the factory ``conv`` accepts as keywords."""
+    try:
+        params = inspect.signature(conv).parameters
+    except (TypeError, ValueError):  # no signature to read (a builtin): pass them all
+        return dict(options)
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return dict(options)
+    return {k: v for k, v in options.items()
+            if k in params and params[k].kind is not inspect.Parameter.POSITIONAL_ONLY}
+
+
+def layer_factory(spec: Union[str, Callable[..., nn.Module], None]) -> Callable[..., nn.Module]:
+    """The layer factory named by ``spec``: :class:`InteractionConv` for ``None``, the object at a
+    class path (``"package.module.Name"``), or ``spec`` itself when it is callable."""
+    if spec is None:
+        return InteractionConv
+    if callable(spec):
+        return spec
+    module, _, name = str(spec).rpartition(".")
+    if not module:
+        raise ValueError(f"interaction layer {spec!r}: expected a class path 'package.module.Name'")
+    try:
+        found = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as err:
+        raise ValueError(f"interaction layer {spec!r} cannot be imported: {err}") from err
+    if not callable(found):
+        raise ValueError(f"interaction layer {spec!r} is not a class or function")
+    return found
+
+
+def layer_path(spec: Union[str, Callable[..., nn.Module], None]) -> Optional[str]:
+    """``spec`` as :func:`layer_factory` reads it back from a checkpoint: ``None``, a class path."""
+    if spec is None or isinstance(spec, str):
+        return spec
+    return f"{spec.__module__}.{spec.__qualname__}"
+
+
 class InteractionBlock(nn.Module):
-    """``num_layers`` stacked :class:`InteractionConv` layers updating the target features.
+    """``num_layers`` stacked interaction layers (by default :class:`InteractionConv`) updating the
+    target features.
 
     Shapes: x_src [Ns, S], x_dst [Nd, D], edge_index [2, E], edge_attr [E, 2] -> [Nd, D] and, with
     ``return_attention``, a list of ``num_layers`` weight tensors. With ``copies`` = K > 1 the
     target rows are K per target of ``edge_index`` (x_dst [Nd·K, D], row i·K + k), and each row
     attends over its target's neighbours (:func:`repeat_targets`; the weights are then
     [E·K, hidden], in that function's edge order).
+
+    Args:
+        conv: the layer factory, called once per layer as
+            ``conv(src_channels, dst_channels, hidden, **options)`` with those of the options
+            :data:`LAYER_OPTIONS` (``edge_dim``, ``norm``, ``num_groups``, ``zero_init``,
+            ``checkpoint``, ``chunk_edges``) that it names as parameters (all of them if it takes
+            ``**kwargs``); ``None`` is :class:`InteractionConv`; a class path string is imported
+            (:func:`layer_factory`). The layer maps
+            ``(x_src, x_dst, edge_index, edge_attr, return_attention=False)`` to [Nd, D], or with
+            ``return_attention`` to ([Nd, D], weights [E, *]) (docs/extending.md).
     """
 
     def __init__(self, num_layers: int, src_channels: int, dst_channels: int, hidden: int = 128,
                  edge_dim: int = 2, norm: str = "layer", num_groups: int = 1,
                  zero_init: bool = False, checkpoint: bool = False,
-                 chunk_edges: int = 32768) -> None:
+                 chunk_edges: int = 32768,
+                 conv: Union[str, Callable[..., nn.Module], None] = None) -> None:
         super().__init__()
         if num_layers < 1:
             raise ValueError("num_layers must be >= 1")
-        self.kernels = "reference"
-        self.layers = nn.ModuleList(
-            InteractionConv(src_channels, dst_channels, hidden, edge_dim, "lanegcn", norm, num_groups,
-                            zero_init, checkpoint, chunk_edges)
-            for _ in range(num_layers))
+        conv = layer_factory(conv)
+        options = layer_options(conv, dict(edge_dim=edge_dim, norm=norm, num_groups=num_groups,
+                                           zero_init=zero_init, checkpoint=checkpoint,
+                                           chunk_edges=chunk_edges))
+        self.layers = nn.ModuleList(conv(src_channels, dst_channels, hidden, **options)
+                                    for _ in range(num_layers))
 
     def forward(self, x_src: Tensor, x_dst: Tensor, edge_index: Tensor, edge_attr: Tensor,
                 return_attention: bool = False, copies: int = 1) -> tuple[Tensor, list[Tensor]]:
-        if _kernels.use_fused(self.kernels, x_dst):
-            return _kernels.interaction_block(self.layers, x_src, x_dst, edge_index, edge_attr,
-                                              return_attention, copies)
         edge_index, edge_attr = repeat_targets(edge_index, edge_attr, copies)
         weights: list[Tensor] = []
         for layer in self.layers:

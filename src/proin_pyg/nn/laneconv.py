@@ -6,8 +6,9 @@ For lane i with features x_i and R relations r (pre_d, suc_d for each dilation d
     out_i = ReLU(x_i + Norm(Linear(ReLU(Norm(y_i)))))
 
 W_self and W_1 ... W_R are the column blocks of one bias-free Linear on [x_i, agg_1, ..., agg_R].
-This module is the definition; ``kernels="fused"`` runs the same parameters through
-:mod:`proin_pyg.nn.kernels.laneconv` (docs/performance.md).
+This module is the definition and imports no backend: ``FusedLaneConv`` and ``FusedLaneConvs`` in
+:mod:`proin_pyg.nn.kernels` override ``forward`` through the hook documented on each class
+(docs/performance.md).
 """
 from __future__ import annotations
 
@@ -18,7 +19,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.nn import MessagePassing
 
-from . import kernels as _kernels
 from .mlp import make_norm
 
 
@@ -60,13 +60,16 @@ class LaneConv(MessagePassing):
         num_relations: R (see :func:`lane_relations`).
         norm: ``"layer"``, ``"group"`` or ``"none"``; ``"group"`` with one group is LaneGCN's.
         num_groups: groups for ``norm="group"``.
+
+    Backend hook: a subclass computing y another way (``FusedLaneConv``) overrides :meth:`forward`
+    only; it may read ``lin`` (the bias-free [W_self W_1 .. W_R] Linear, weight [C, (R+1)·C]),
+    ``channels`` and ``num_relations``, and hands y [L, C] to :meth:`fuse_block`.
     """
 
     def __init__(self, channels: int, num_relations: int, norm: str = "layer",
                  num_groups: int = 1) -> None:
         super().__init__(aggr="sum", node_dim=0)
         self.channels, self.num_relations = channels, num_relations
-        self.kernels = "reference"
         self.lin = nn.Linear((num_relations + 1) * channels, channels, bias=False)  # [W_self W_1..W_R]
         self.norm1 = make_norm(norm, channels, num_groups)
         self.lin2 = nn.Linear(channels, channels, bias=False)
@@ -82,8 +85,6 @@ class LaneConv(MessagePassing):
         Returns:
             [L, C].
         """
-        if _kernels.use_fused(self.kernels, x):
-            return self.fuse_block(_kernels.lane_conv(self, x, edge_index, edge_type), x)
         num_lanes, r_count = x.size(0), self.num_relations
         # Σ_{j ∈ N_r(i)} x_j for every (lane i, relation r), in row i·R + r of a [L·R, C] table
         slot = torch.stack([edge_index[0], edge_index[1] * r_count + edge_type])
@@ -95,20 +96,18 @@ class LaneConv(MessagePassing):
         return x_j
 
     def fuse_block(self, y: Tensor, x: Tensor) -> Tensor:
-        """LaneGCN's fuse block: ReLU(x + Norm(Linear(ReLU(Norm(y)))))."""
+        """LaneGCN's fuse block: ReLU(x + Norm(Linear(ReLU(Norm(y))))). Part of the backend hook."""
         return F.relu(x + self.norm2(self.lin2(F.relu(self.norm1(y)))))
 
 
 class LaneConvs(nn.ModuleList):
-    """A stack of :class:`LaneConv` layers on one lane graph: [L, C] -> [L, C]."""
+    """A stack of :class:`LaneConv` layers on one lane graph: [L, C] -> [L, C]. Backend hook
+    (``FusedLaneConvs``): the layers, as this list, and their own hook."""
 
     def __init__(self, num_layers: int, channels: int, num_relations: int) -> None:
         super().__init__(LaneConv(channels, num_relations) for _ in range(num_layers))
-        self.kernels = "reference"
 
     def forward(self, x: Tensor, edge_index: Tensor, edge_type: Tensor) -> Tensor:
-        if len(self) and _kernels.use_fused(self.kernels, x):
-            return _kernels.lane_convs(list(self), x, edge_index, edge_type)
         for conv in self:
             x = conv(x, edge_index, edge_type)
         return x

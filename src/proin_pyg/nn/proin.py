@@ -11,11 +11,12 @@ from proin_pyg.checks import lane_relation_mismatch
 
 from .encoders import AgentEncoder, MapEncoder
 from .heads import Decoder, DetachScores, detach_scores_mode, mode_softmax
-from .interaction import InteractionBlock, repeat_targets
-from .kernels import check_kernels, set_kernels
+from .interaction import InteractionBlock, layer_factory, layer_path, repeat_targets
+from .kernels import KERNELS, check_kernels, set_backend  # the one selection point of nn/
 from .laneconv import lane_relations, stack_relations
 
 AttentionDict = dict[str, list[tuple[Tensor, Tensor]]]
+__all__ = ["KERNELS", "STAGES", "ProIn", "ProInOutput"]
 STAGES = ("a2l", "m2a_e", "a2a", "m2a_s", "m2a_m")  #: the interaction stages, in network order
 
 
@@ -93,6 +94,12 @@ class ProIn(nn.Module):
             default: to the trajectory heads and the trunk), ``offsets`` (the trajectory offsets
             detached, the mode features attached: LaneGCN's reading) or ``all`` (only the score MLP
             is trained by eq:cls); the booleans of older configs read as ``all`` / ``none``.
+        interaction_layer: the layer G of every interaction stage (``a2l``, ``m2a_e``, ``a2a``,
+            ``m2a_s``, ``m2a_m``): a class path (``"package.module.Name"``) or a class, built by
+            :class:`~proin_pyg.nn.interaction.InteractionBlock` (its ``conv`` argument);
+            ``None`` (default) is the paper's :class:`~proin_pyg.nn.interaction.InteractionConv`.
+            Stored in ``init_args`` as a class path (docs/extending.md). A layer class without a
+            fused twin runs its own ``forward`` under every ``kernels``.
     """
 
     def __init__(self, hist_steps: int = 20, future_steps: int = 30, num_modes: int = 6,
@@ -103,9 +110,11 @@ class ProIn(nn.Module):
                  num_heads: int = 1, return_attention: bool = False, type_dim: int = 16,
                  zero_init_residual: bool = False, checkpoint_stages: Sequence[str] = (),
                  chunk_edges: int = 32768, kernels: str = "auto",
-                 detach_scores: Union[DetachScores, bool] = "none") -> None:
+                 detach_scores: Union[DetachScores, bool] = "none",
+                 interaction_layer: Union[str, type, None] = None) -> None:
         super().__init__()
         check_kernels(kernels)
+        conv = layer_factory(interaction_layer)
         #: the constructor arguments, stored in checkpoints so a network can be rebuilt from one
         self.init_args: dict[str, Any] = dict(
             hist_steps=hist_steps, future_steps=future_steps, num_modes=num_modes, hidden=hidden,
@@ -114,7 +123,8 @@ class ProIn(nn.Module):
             laneconv_layers=laneconv_layers, use_m2a_e=use_m2a_e, use_a2a=use_a2a, use_m2a_s=use_m2a_s,
             use_m2a_m=use_m2a_m, num_heads=num_heads, return_attention=return_attention, type_dim=type_dim,
             zero_init_residual=zero_init_residual, checkpoint_stages=list(checkpoint_stages),
-            chunk_edges=chunk_edges, kernels=kernels, detach_scores=detach_scores_mode(detach_scores))
+            chunk_edges=chunk_edges, kernels=kernels, detach_scores=detach_scores_mode(detach_scores),
+            interaction_layer=layer_path(interaction_layer))
         unknown = set(checkpoint_stages) - set(STAGES)
         if unknown:
             raise ValueError(f"unknown checkpoint_stages {sorted(unknown)}; choose from {STAGES}")
@@ -125,26 +135,28 @@ class ProIn(nn.Module):
         self.relations = lane_relations(list(dilations))
         self.agent_encoder = AgentEncoder(hist_steps, hidden, num_agent_types, type_dim)
         self.map_encoder = MapEncoder(hidden, lane_attr_dim, len(self.relations), hidden,
-                                      laneconv_layers, a2m_layers, ckpt["a2l"], chunk_edges)
+                                      laneconv_layers, a2m_layers, ckpt["a2l"], chunk_edges, conv)
 
         def stage(name: str, layers: int) -> InteractionBlock:
             return InteractionBlock(layers, hidden, hidden, hidden, zero_init=zero_init_residual,
-                                    checkpoint=ckpt[name], chunk_edges=chunk_edges)
+                                    checkpoint=ckpt[name], chunk_edges=chunk_edges, conv=conv)
         self.m2a_e = stage("m2a_e", m2a_layers) if use_m2a_e else None
         self.a2a = stage("a2a", a2a_layers) if use_a2a else None
         self.m2a_s = stage("m2a_s", m2a_layers) if use_m2a_s else None
         self.decoders = nn.ModuleList(
             Decoder(hidden, num_modes, future_steps, m2a_layers if use_m2a_m else 0,
-                    zero_init_residual, ckpt["m2a_m"], chunk_edges, detach_scores)
+                    zero_init_residual, ckpt["m2a_m"], chunk_edges, detach_scores, conv)
             for _ in range(num_heads))
         self.kernels = kernels
-        set_kernels(self, kernels)
+        set_backend(self, kernels)
 
     def set_kernels(self, kernels: str) -> None:
-        """Switch every layer to ``kernels`` (the parameters stay as they are)."""
+        """Switch every layer to ``kernels`` (:func:`proin_pyg.nn.kernels.set_backend`: the
+        parameters and ``state_dict`` stay as they are)."""
+        check_kernels(kernels)
         self.kernels = kernels
         self.init_args["kernels"] = kernels
-        set_kernels(self, kernels)
+        set_backend(self, kernels)
 
     def forward(self, data: HeteroData, return_attention: Optional[bool] = None) -> ProInOutput:
         """

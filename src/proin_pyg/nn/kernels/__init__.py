@@ -1,48 +1,77 @@
-"""The fused kernels: a second implementation of the network's layers with the same parameters.
+"""The network backends: the reference layers and their fused twins, chosen in one place.
 
-``ProIn(kernels=...)`` picks the implementation of every layer:
+``ProIn(kernels=...)`` and :meth:`ProIn.set_kernels <proin_pyg.nn.ProIn.set_kernels>` call
+:func:`set_backend`, which picks the implementation of every layer:
 
 - ``"reference"``: the layers as defined (:mod:`proin_pyg.nn.interaction`,
   :mod:`proin_pyg.nn.laneconv`), plain PyG ``MessagePassing.propagate`` and
   ``torch_geometric.utils.softmax``; no host synchronisation, any device, ``torch.compile``-able.
-- ``"fused"``: this package (folded weights, target-sorted edges, CSR products; first-order
-  autograd only), faster on a CPU (bench/README.md).
-- ``"auto"`` (default): ``fused`` where the layer's input lives on a CPU, ``reference`` elsewhere
-  (on CUDA the fused kernels' sorting and CSR building cost host synchronisations, and
-  PyG's scatter kernels are the ones tuned for GPUs).
+- ``"fused"``: the subclasses of this package, :class:`FusedInteractionConv`,
+  :class:`FusedInteractionBlock`, :class:`FusedLaneConv` and :class:`FusedLaneConvs` (folded
+  weights, target-sorted edges, CSR products; first-order autograd only), faster on a CPU
+  (bench/README.md).
+- ``"auto"`` (default): the same subclasses, each running ``fused`` where its input lives on a CPU
+  and the reference ``forward`` elsewhere (:func:`use_fused`; on CUDA the fused kernels' sorting
+  and CSR building cost host synchronisations, and PyG's scatter kernels are the ones tuned for
+  GPUs).
 
-Both give the same outputs and gradients to float32 rounding (tests/test_kernels.py) and hold the
-same ``state_dict``. docs/performance.md lists each trick.
+Each twin overrides ``forward`` only and reads its reference layer through the hook that layer
+documents. A module whose class has no registered twin (:data:`FUSED`, :func:`register_fused`)
+stays reference under every backend. Both give the same outputs and gradients to float32 rounding
+(tests/test_kernels.py) and hold the same ``state_dict``. docs/performance.md lists each trick.
+
+This package is imported, within :mod:`proin_pyg.nn`, by :mod:`proin_pyg.nn.proin` only (the one
+selection point; tests/test_imports.py); the reference layers import nothing from it.
 """
 from __future__ import annotations
 
-from torch import Tensor, nn
+from typing import TypeVar
 
-from .interaction import interaction, interaction_block
-from .laneconv import lane_conv, lane_convs
+from torch import nn
 
-KERNELS = ("auto", "reference", "fused")
+from .base import FUSED, KERNELS, check_kernels, reference_class, register_fused, use_fused
+from .interaction import FusedInteractionBlock, FusedInteractionConv, interaction, interaction_block
+from .laneconv import FusedLaneConv, FusedLaneConvs, lane_conv, lane_convs
 
-__all__ = ["KERNELS", "check_kernels", "interaction", "interaction_block", "lane_conv", "lane_convs",
+__all__ = ["FUSED", "KERNELS", "FusedInteractionBlock", "FusedInteractionConv", "FusedLaneConv",
+           "FusedLaneConvs", "backend_of", "check_kernels", "interaction", "interaction_block",
+           "lane_conv", "lane_convs", "reference_class", "register_fused", "set_backend",
            "set_kernels", "use_fused"]
 
+for _twin in (FusedInteractionConv, FusedInteractionBlock, FusedLaneConv, FusedLaneConvs):
+    register_fused(_twin)
 
-def check_kernels(kernels: str) -> str:
-    if kernels not in KERNELS:
-        raise ValueError(f"unknown kernels {kernels!r}; choose from {KERNELS}")
-    return kernels
-
-
-def use_fused(kernels: str, x: Tensor) -> bool:
-    """Whether a layer set to ``kernels`` runs the fused kernels on input ``x``."""
-    if kernels == "auto":
-        return x.device.type == "cpu"
-    return kernels == "fused"
+M = TypeVar("M", bound=nn.Module)
 
 
-def set_kernels(module: nn.Module, kernels: str) -> None:
-    """Set ``kernels`` on every layer of ``module`` that has the switch."""
-    check_kernels(kernels)
+def set_backend(module: M, backend: str) -> M:
+    """Run every layer of ``module`` (itself included) on ``backend`` (:data:`KERNELS`), in place.
+
+    A layer whose reference class has a registered fused twin that supports it becomes that twin
+    (``__class__`` swapped, its ``backend`` set to ``"fused"`` or ``"auto"``) under ``fused`` and
+    ``auto``, and its reference class again under ``reference``; the parameters, buffers and
+    ``state_dict`` keys stay as they are. Every other module is left alone. Returns ``module``.
+    """
+    check_kernels(backend)
     for m in module.modules():
-        if hasattr(m, "kernels"):
-            m.kernels = kernels
+        ref = reference_class(m)
+        twin = FUSED.get(ref) if backend != "reference" else None
+        if twin is not None and not getattr(twin, "supports", lambda _: True)(m):
+            twin = None
+        target = ref if twin is None else twin
+        if type(m) is not target:
+            m.__class__ = target
+        if twin is None:
+            m.__dict__.pop("backend", None)
+        else:
+            m.backend = backend
+    return module
+
+
+def backend_of(module: nn.Module) -> str:
+    """``"reference"`` for a module running its reference class, else its twin's ``backend``."""
+    return "reference" if reference_class(module) is type(module) else module.backend
+
+
+#: the former name of :func:`set_backend`
+set_kernels = set_backend

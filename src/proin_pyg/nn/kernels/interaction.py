@@ -1,5 +1,7 @@
 """Fused kernels of G (:class:`~proin_pyg.nn.interaction.InteractionConv`): same parameters, same
 values (tested against the reference, tests/test_kernels.py), less work per edge on a CPU.
+:class:`FusedInteractionConv` and :class:`FusedInteractionBlock` are the layers' fused twins; they
+read the reference layer through its documented backend hook only.
 
 What differs from the reference (docs/performance.md):
 
@@ -16,17 +18,16 @@ What differs from the reference (docs/performance.md):
 from __future__ import annotations
 
 import weakref
-from typing import TYPE_CHECKING, NamedTuple, Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
+from ..interaction import InteractionBlock, InteractionConv
+from .base import use_fused
 from .sparse import EdgeSet, spmm
-
-if TYPE_CHECKING:
-    from ..interaction import InteractionConv
 
 
 class Folded(NamedTuple):
@@ -47,7 +48,7 @@ _CACHE: "weakref.WeakKeyDictionary[InteractionConv, tuple[tuple, Tensor, Folded]
     weakref.WeakKeyDictionary()
 
 
-def fold(conv: "InteractionConv") -> Folded:
+def fold(conv: InteractionConv) -> Folded:
     """The products of ``conv``'s weights that the fused G uses.
 
     Formed on every call while autograd records. Otherwise (inference) reused while every input
@@ -70,7 +71,7 @@ def fold(conv: "InteractionConv") -> Folded:
     return folded
 
 
-def _fold(conv: "InteractionConv") -> Folded:
+def _fold(conv: InteractionConv) -> Folded:
     """In float32 even under autocast: the products are exact to float32 and autocast casts them
     for each product (so a cached one serves autocast and plain calls alike)."""
     with torch.autocast(conv.w1.weight.device.type, enabled=False):
@@ -87,7 +88,7 @@ def _fold(conv: "InteractionConv") -> Folded:
             value=conv.w3.weight @ w_g, value_bias=conv.w3.weight @ b_g)
 
 
-def interaction(conv: "InteractionConv", x_src: Tensor, x_dst: Tensor, edge_index: Tensor,
+def interaction(conv: InteractionConv, x_src: Tensor, x_dst: Tensor, edge_index: Tensor,
                 edge_attr: Tensor, return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
     """One layer: (a' [Nd, hidden] before the post block, α [E, hidden] in input order or None)."""
     edges = EdgeSet(edge_index, x_src.size(0), x_dst.size(0))
@@ -95,7 +96,7 @@ def interaction(conv: "InteractionConv", x_src: Tensor, x_dst: Tensor, edge_inde
     return out, (edges.unsort(alpha) if alpha is not None else None)
 
 
-def interaction_block(layers: Sequence["InteractionConv"], x_src: Tensor, x_dst: Tensor,
+def interaction_block(layers: Sequence[InteractionConv], x_src: Tensor, x_dst: Tensor,
                       edge_index: Tensor, edge_attr: Tensor, return_attention: bool,
                       copies: int) -> tuple[Tensor, list[Tensor]]:
     """:class:`~proin_pyg.nn.interaction.InteractionBlock` on one sorted :class:`EdgeSet` shared
@@ -117,7 +118,7 @@ def interaction_block(layers: Sequence["InteractionConv"], x_src: Tensor, x_dst:
     return x_dst, weights
 
 
-def attend(conv: "InteractionConv", x_src: Tensor, x_dst: Tensor, edges: EdgeSet, attr: Tensor,
+def attend(conv: InteractionConv, x_src: Tensor, x_dst: Tensor, edges: EdgeSet, attr: Tensor,
            return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
     """a' = Σ_j α_ij g_ij W3 + a_i W2 on sorted edges; ``attr`` [E, 2] per sorted edge, or [G, 2]
     per group of ``edges.group_op``. α in sorted edge order."""
@@ -135,7 +136,7 @@ def attend(conv: "InteractionConv", x_src: Tensor, x_dst: Tensor, edges: EdgeSet
     return out + F.linear(x_dst, conv.w2.weight), alpha
 
 
-def _chunked(conv: "InteractionConv", src_part: Optional[Tensor], dst_part: Tensor,
+def _chunked(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Tensor,
              edge_part: Tensor, edges: EdgeSet, fw: Folded, return_attention: bool
              ) -> tuple[Tensor, Optional[Tensor]]:
     """:func:`_softmax_sum` over target ranges of ``chunk_edges`` edges, each checkpointed: only
@@ -161,7 +162,7 @@ def _chunked(conv: "InteractionConv", src_part: Optional[Tensor], dst_part: Tens
     return torch.cat(outs), (torch.cat(alphas) if return_attention else None)
 
 
-def _softmax_sum(conv: "InteractionConv", src_part: Optional[Tensor], dst_part: Tensor,
+def _softmax_sum(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Tensor,
                  edge_part: Tensor, edges: EdgeSet, fw: Folded, return_attention: bool
                  ) -> tuple[Tensor, Optional[Tensor]]:
     """Σ_j e_ij v_ij / Σ_j e_ij with e = exp(logit − max over the target's own edges)."""
@@ -186,3 +187,39 @@ def _softmax_sum(conv: "InteractionConv", src_part: Optional[Tensor], dst_part: 
     out = torch.addcmul(edges.scatter_sum(weighted) / den, has_edges.to(den.dtype), fw.value_bias)
     alpha = (e / den.index_select(0, edges.dst)).detach() if return_attention else None
     return out, alpha
+
+
+class FusedInteractionConv(InteractionConv):
+    """:class:`~proin_pyg.nn.interaction.InteractionConv` through the fused kernels
+    (:func:`interaction`); same parameters and ``state_dict``. ``backend``: ``"fused"``, or
+    ``"auto"`` (the reference ``forward`` where ``x_dst`` is not on a CPU)."""
+
+    backend = "fused"
+
+    def forward(self, x_src: Tensor, x_dst: Tensor, edge_index: Tensor, edge_attr: Tensor,
+                return_attention: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        if not use_fused(self.backend, x_dst):
+            return super().forward(x_src, x_dst, edge_index, edge_attr, return_attention)
+        out, alpha = interaction(self, x_src, x_dst, edge_index, edge_attr, return_attention)
+        out = self.finish(out, x_dst)
+        return (out, alpha) if return_attention else out
+
+
+class FusedInteractionBlock(InteractionBlock):
+    """:class:`~proin_pyg.nn.interaction.InteractionBlock` through :func:`interaction_block` (one
+    sorted edge set for all layers, the ``copies`` never materialised). Supports the blocks whose
+    ``layers`` are all :class:`InteractionConv` (or its twin); a block of other layers stays
+    reference, its layers on their own backends."""
+
+    backend = "fused"
+
+    @classmethod
+    def supports(cls, block: InteractionBlock) -> bool:
+        return all(type(layer) in (InteractionConv, FusedInteractionConv) for layer in block.layers)
+
+    def forward(self, x_src: Tensor, x_dst: Tensor, edge_index: Tensor, edge_attr: Tensor,
+                return_attention: bool = False, copies: int = 1) -> tuple[Tensor, list[Tensor]]:
+        if not use_fused(self.backend, x_dst):
+            return super().forward(x_src, x_dst, edge_index, edge_attr, return_attention, copies)
+        return interaction_block(self.layers, x_src, x_dst, edge_index, edge_attr,
+                                 return_attention, copies)
