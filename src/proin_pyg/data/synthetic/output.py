@@ -41,7 +41,7 @@ STAGING = "generating"
 #: a processed folder of :class:`~proin_pyg.data.datasets.ScenarioDataset`: ``<split>-<hash>``
 _PROCESSED_DIR = re.compile(r"^.+-[0-9a-f]{10}$")
 #: the files processing writes in it besides ``<name>.scene`` (its args and skips records)
-_PROCESSED_RECORDS = ("args.json", "skipped.json")
+_PROCESSED_RECORDS = ("args.json", "skipped.json", "inputs.json")
 
 
 def read_marker(root: Path) -> dict[str, Any] | None:
@@ -207,9 +207,9 @@ def remove_processed(processed: Path) -> None:
     """Delete what dataset processing wrote under ``processed`` (``root/processed``), nothing else.
 
     Processing (:meth:`~proin_pyg.data.datasets.ScenarioDataset._prepare`) writes folders
-    ``<split>-<hash>`` holding ``args.json`` or ``skipped.json``; in those, this deletes those
-    records, the ``<name>.scene`` files that start with the storage format's magic bytes and dead
-    writers' temporaries, then the folders left empty. Links are not followed; other files and
+    ``<split>-<hash>`` holding ``args.json``, ``skipped.json`` or ``inputs.json``; in those, this
+    deletes those records, the ``<name>.scene`` files that start with the storage format's magic
+    bytes and dead writers' temporaries, then the folders left empty. Links are not followed; other files and
     folders (the user's) are kept, and named in a warning.
     """
     from proin_pyg.data.storage import MAGIC, OLD_MAGICS, SUFFIX
