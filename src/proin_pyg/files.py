@@ -29,7 +29,7 @@ import socket
 import stat
 import time
 from pathlib import Path
-from typing import Callable, Collection, Iterator
+from typing import Callable, Collection, Iterable, Iterator
 
 TEMP_PREFIX = ".tmp-"
 #: a temporary of another host (shared file system) counts as stale after this long unchanged
@@ -124,13 +124,17 @@ def temporary_is_stale(path: Path, now: float | None = None) -> bool:
     return age > FOREIGN_STALE_S  # another host's
 
 
-def remove_stale_temporaries(folder: str | os.PathLike[str], folders: Collection[str] = ()) -> int:
+def remove_stale_temporaries(folder: str | os.PathLike[str], folders: Collection[str] = (),
+                             names: Iterable[str] | None = None) -> int:
     """Delete the temporaries of dead writers in ``folder`` (:func:`temporary_is_stale`): regular
     files, and folders whose name part (``.tmp-<name>...``) is in ``folders`` (the temporary
     folders the caller makes, e.g. generation's ``generating``); never a link, never any other
-    folder. Returns how many were removed."""
+    folder. ``names``: the folder's entries when the caller listed it already (a large folder is
+    then not listed again). Returns how many were removed."""
     removed = 0
-    for path in Path(folder).glob(TEMP_PREFIX + "*"):
+    found = (Path(folder).glob(TEMP_PREFIX + "*") if names is None else
+             [Path(folder, name) for name in names if name.startswith(TEMP_PREFIX)])
+    for path in found:
         if not temporary_is_stale(path):
             continue
         try:

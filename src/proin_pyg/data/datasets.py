@@ -53,7 +53,7 @@ from .av1 import build_av1_scene, load_city_map, map_file_city
 from .av2 import build_av2_scene
 from .errors import LimitError, ScenarioError
 from .scene_builder import ScenarioGraph, SceneLimits
-from proin_pyg.files import atomic_write_bytes, remove_stale_temporaries
+from proin_pyg.files import TEMP_PREFIX, atomic_write_bytes, remove_stale_temporaries
 
 from . import processing
 from .processing import (ARGS_FILE, INPUTS_FILE, MAP_FILE_PATTERNS, SKIPPED_FILE,
@@ -141,9 +141,10 @@ class ScenarioDataset(Dataset):
         self._raw = self._raw_items()
         if self.subset is not None:
             self._raw = self._raw[: max(self.subset, 0)]
+        #: the scenario name of each raw input (``_name``), computed once per open
+        self._raw_names = [self._name(raw) for raw in self._raw]
         self._prepare()
-        self._names = [self._name(raw) for raw in self._raw
-                       if self._name(raw) not in self.skipped]
+        self._names = [name for name in self._raw_names if name not in self.skipped]
 
     # ---- layout (subclasses) -----------------------------------------------------------------
 
@@ -170,8 +171,8 @@ class ScenarioDataset(Dataset):
 
     @staticmethod
     def _name(raw: str) -> str:
-        """Scenario name of a raw input (file stem or folder name)."""
-        return Path(raw).stem
+        """Scenario name of a raw input (file stem or folder name): ``Path(raw).stem``."""
+        return _stem(raw)
 
     # ---- PyG Dataset ------------------------------------------------------------------------
 
@@ -238,9 +239,17 @@ class ScenarioDataset(Dataset):
         return out
 
     def raw_path(self, idx: int) -> str:
-        """The raw input (AV1 CSV / AV2 scenario folder) of scene ``idx``."""
-        name = self._names[idx]
-        return next(raw for raw in self._raw if self._name(raw) == name)
+        """The raw input (AV1 CSV / AV2 scenario folder) of scene ``idx`` (O(1): a name -> input
+        index built at the first call)."""
+        return self._raw_index[self._names[idx]]
+
+    @functools.cached_property
+    def _raw_index(self) -> dict[str, str]:
+        """{scenario name: its raw input} (the first input of a name, as a scan finds it)."""
+        index: dict[str, str] = {}
+        for raw, name in zip(self._raw, self._raw_names):
+            index.setdefault(name, raw)
+        return index
 
     def __repr__(self) -> str:
         """``Argoverse1Dataset(17, split='train', T=20, F=30, dilations=(1, 2, 4))``, plus the
@@ -303,7 +312,10 @@ class ScenarioDataset(Dataset):
     def _prepare(self) -> None:
         """Process every raw input without an up-to-date processed file (resumably, atomically)."""
         out_dir = self._open_folder()
-        remove_stale_temporaries(out_dir)  # left by a killed run; never a running process's
+        listing = os.listdir(out_dir)  # once: a full split's folder holds 200k scenes
+        temporaries = [n for n in listing if n.startswith(TEMP_PREFIX)]
+        # left by a killed run; never a running process's
+        remove_stale_temporaries(out_dir, names=temporaries)
         self._skips_changed = False
         self.skipped = self._read_skipped()
         if self.strict:
@@ -321,10 +333,11 @@ class ScenarioDataset(Dataset):
         self.skipped.update(new_skipped)
         self.skip_causes.update({self._name(raw): {"kind": "name", "file": raw, "stamp": None}
                                  for raw in bad_ids})
-        existing = {p.name for p in out_dir.iterdir()}
+        existing = set(listing)
+        existing.difference_update(n for n in temporaries if not os.path.lexists(out_dir / n))
         records_changed, capped = self._check_records(out_dir, existing, new_skipped)
-        todo = [raw for raw in self._raw if self._name(raw) + SUFFIX not in existing
-                and self._name(raw) not in self.skipped]
+        todo = [raw for raw, name in zip(self._raw, self._raw_names)
+                if name + SUFFIX not in existing and name not in self.skipped]
         if todo:
             if not (out_dir / ARGS_FILE).exists():
                 atomic_write_bytes(out_dir / ARGS_FILE, json.dumps(self.config(), indent=1).encode())
@@ -353,8 +366,7 @@ class ScenarioDataset(Dataset):
         self.records = self._read_records()
         changed: list[str] = []
         adopted = capped = 0
-        for raw in self._raw:
-            name = self._name(raw)
+        for raw, name in zip(self._raw, self._raw_names):
             if name + SUFFIX not in existing or name in self.skipped:
                 continue
             record = self.records.get(name)
@@ -386,14 +398,15 @@ class ScenarioDataset(Dataset):
 
     def _write_records(self) -> None:
         """Write :data:`INPUTS_FILE` (:func:`~proin_pyg.data.processing.write_records`)."""
-        processing.write_records(self.processed_dir, {self._name(raw) for raw in self._raw},
-                                 self.records)
+        processing.write_records(self.processed_dir, set(self._raw_names), self.records)
 
     def _run(self, todo: list[str], out_dir: Path) -> dict[str, str]:
         """Process ``todo``; returns {scenario name: problem} of the skipped ones."""
         build, kwargs = self._build_args()
-        tasks = [(build, raw, str(out_dir / (self._name(raw) + SUFFIX)), kwargs, self.pre_transform)
-                 for raw in todo]
+        names = dict(zip(todo, map(self._name, todo)))  # {raw: scenario name}
+        folder = str(out_dir)
+        tasks = [(build, raw, os.path.join(folder, name + SUFFIX), kwargs, self.pre_transform)
+                 for raw, name in names.items()]
         skipped: dict[str, str] = {}
         task_s: list[float] = []
         nbytes = 0
@@ -406,16 +419,17 @@ class ScenarioDataset(Dataset):
                 task_s.append(seconds)
                 nbytes += size
                 if problem is None:
-                    self.records[self._name(raw)] = record
+                    self.records[names[raw]] = record
                     continue
                 if self.strict:
                     raise ScenarioError(raw, problem)
-                skipped[self._name(raw)] = problem
+                name = names[raw]
+                skipped[name] = problem
                 kind, file = fault
-                self.skip_causes[self._name(raw)] = {"kind": kind, "file": file, "stamp": file_stamp(file),
-                                                     "input": raw, "input_stamp": file_stamp(raw)}
+                self.skip_causes[name] = {"kind": kind, "file": file, "stamp": file_stamp(file),
+                                          "input": raw, "input_stamp": file_stamp(raw)}
                 if kind == "limit":
-                    self.skip_causes[self._name(raw)]["limits"] = self.limits.as_dict()
+                    self.skip_causes[name]["limits"] = self.limits.as_dict()
         except OSError as exc:
             if exc.errno != errno.ENOSPC:
                 raise
@@ -458,6 +472,38 @@ class ScenarioDataset(Dataset):
             log.log(logging.WARNING if warn else logging.INFO, text)
         if self.log:
             print(text, file=sys.stderr)
+
+
+def _basename(raw: str) -> str:
+    """``Path(raw).name`` without building a Path (a full split names 200k inputs per open)."""
+    name = raw.rpartition(os.sep)[2]
+    return name if name not in ("", ".", "..") else Path(raw).name
+
+
+def _stem(raw: str) -> str:
+    """``Path(raw).stem``, as :func:`_basename` (a name's last suffix removed, a leading dot kept)."""
+    name = _basename(raw)
+    dot = name.rfind(".")
+    return name[:dot] if 0 < dot < len(name) - 1 else name
+
+
+def _any_csv(folder: Path) -> bool:
+    """``any(folder.glob("*.csv"))``, stopping at the first (glob lists the whole folder first)."""
+    with os.scandir(folder) as entries:
+        return any(e.name.endswith(".csv") for e in entries)
+
+
+def _child(folder: str, name: str) -> str:
+    """``str(Path(folder) / name)`` of a normalised ``folder`` and a listed entry name."""
+    return name if folder == "." else os.path.join(folder, name)
+
+
+def _is_dir(entry: os.DirEntry) -> bool:
+    """``Path.is_dir()`` of a listed entry (following links; False when it cannot be read)."""
+    try:
+        return entry.is_dir()
+    except OSError:
+        return False
 
 
 _AV1_HELP = """\
@@ -576,15 +622,19 @@ class Argoverse1Dataset(ScenarioDataset):
             fail(f"root {root} does not exist")
         if not data.is_dir():
             fail(f"{data} does not exist")
-        if not any(data.glob("*.csv")):
+        if not _any_csv(data):
             fail(f"{data} has no .csv files")
         maps = Path(self.map_dir)
         if not maps.is_dir() or not any(maps.glob("*_vector_map.xml")):
             fail(f"no *_vector_map.xml in map folder {maps}")
 
     def _raw_items(self) -> list[str]:
-        files = sorted(Path(self.raw_dir).glob("*.csv"), key=lambda p: stem_key(p.stem))
-        return [str(p) for p in files]
+        """``root/<split>/data/*.csv`` in :func:`stem_key` order of their stems (one listing)."""
+        folder = str(Path(self.raw_dir))
+        with os.scandir(folder) as entries:
+            names = [e.name for e in entries if e.name.endswith(".csv")]  # as glob("*.csv")
+        names.sort(key=lambda name: stem_key(_stem(name)))
+        return [_child(folder, name) for name in names]
 
     def config(self) -> dict[str, Any]:
         """The base configuration plus the content hashes of the city map files (``map_dir``):
@@ -603,8 +653,7 @@ class Argoverse1Dataset(ScenarioDataset):
 
         bad: dict[str, str] = {}
         by_id: dict[int, list[str]] = {}
-        for raw in self._raw:
-            stem = Path(raw).stem
+        for raw, stem in zip(self._raw, self._raw_names):
             if stem.isascii() and stem.isdigit():
                 seq_id = int(stem)
                 problem = seq_id_problem(seq_id)
@@ -690,7 +739,8 @@ class Argoverse2Dataset(ScenarioDataset):
 
     @staticmethod
     def _name(raw: str) -> str:
-        return Path(raw).name
+        """The scenario folder's name (``Path(raw).name``)."""
+        return _basename(raw)
 
     def _check_layout(self, root: Path) -> None:
         def fail(problem: str) -> None:
@@ -704,7 +754,12 @@ class Argoverse2Dataset(ScenarioDataset):
             fail(f"no <scenario_id>/scenario_*.parquet under {split}")
 
     def _raw_items(self) -> list[str]:
-        return [str(p) for p in sorted(Path(self.raw_dir).iterdir()) if p.is_dir()]
+        """The scenario folders of ``root/<split>`` sorted by name (one listing; links to folders
+        count, as ``Path.is_dir``)."""
+        folder = str(Path(self.raw_dir))
+        with os.scandir(folder) as entries:
+            names = [e.name for e in entries if _is_dir(e)]
+        return [_child(folder, name) for name in sorted(names)]
 
     def _bad_ids(self) -> dict[str, str]:
         """Scenario folders without ``scenario_<folder name>.parquet`` (the parquet's own

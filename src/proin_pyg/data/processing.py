@@ -17,6 +17,7 @@ import multiprocessing as mp
 import os
 import pickle
 import re
+import stat
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
@@ -64,8 +65,8 @@ def input_stamp(raw: str) -> list:
     (AV1 CSV), or [[name, size, mtime_ns], ...] of the files in a scenario folder (AV2 parquet and
     map JSON); None when it is missing. A scene is rebuilt when its input's stamp changes."""
     try:
-        if not os.path.isdir(raw):
-            st = os.stat(raw)
+        st = os.stat(raw)  # one stat per input (a full split opens 200k of them)
+        if not stat.S_ISDIR(st.st_mode):
             return [st.st_size, st.st_mtime_ns]
         with os.scandir(raw) as entries:
             found = [(e.name, e.stat()) for e in entries if e.is_file()]
