@@ -5,6 +5,9 @@ Runs the data pipeline (bench/data.py) and the network (bench/model.py) on the r
 the reference figure of issue 7 (LaneGCN, HiVT and QCNet on the same kind of machine) and the
 target, then AV1 and AV2 with each network backend side by side (``ProIn(kernels=...)``:
 reference, fused, auto; plus ``torch.compile`` of the reference). About 10 minutes on 2 cores.
+
+``python -m bench scale [--sizes 1000,5000,25000] [--full]``: processing and reopening costs in
+the split's size on generated AV1 scenes (bench/scale.py).
 """
 from __future__ import annotations
 
@@ -66,6 +69,11 @@ def rows_for(data_rows: list[dict], model_rows: list[dict]) -> list[tuple[str, f
 
 
 def main() -> None:
+    if sys.argv[1:2] == ["scale"]:  # python -m bench scale: costs in the split's size (bench/scale.py)
+        import scale
+
+        scale.main(sys.argv[2:])
+        return
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeat", type=int, default=20, help="copies of each real scene set (data)")
     parser.add_argument("--iters", type=int, default=5, help="timed iterations (network)")
