@@ -35,6 +35,7 @@ def _csv(folder: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
+@pytest.mark.slow
 def test_nan_forecasts_are_misses_not_hits(generated_root: Path, tmp_path: Path) -> None:
     dm = _dm(generated_root, test_split="val")
     torch.manual_seed(0)
@@ -77,6 +78,7 @@ def test_nan_weights_fail_the_test_and_write_no_metrics(generated_root: Path, tm
     assert not (tmp_path / report.CSV_NAME).exists()
 
 
+@pytest.mark.slow
 def test_lightning_test_of_a_nan_checkpoint_names_it(cli_ckpt: Path, generated_root: Path,
                                                      tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     ckpt = torch.load(cli_ckpt, map_location="cpu", weights_only=True)

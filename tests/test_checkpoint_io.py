@@ -124,6 +124,7 @@ CONFIGS = [("av1.yaml",), ("av2.yaml",), ("demo.yaml",), ("av1.yaml", "av1_ensem
            ("av2.yaml", "av2_ensemble.yaml"), ("demo.yaml", "bench run")]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("configs", CONFIGS, ids=["+".join(c) for c in CONFIGS])
 def test_every_config_saves_checkpoints_atomically(configs: tuple[str, ...], tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:

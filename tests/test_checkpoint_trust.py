@@ -180,6 +180,7 @@ def run(subcommand: str, generated_root: Path, tmp_path: Path, monkeypatch: pyte
           "--trainer.logger", "false", *args])
 
 
+@pytest.mark.slow
 def test_typed_and_config_options_beat_the_checkpoint_and_paths_never_come_from_it(
         cli_ckpt: Path, tmp_path: Path, generated_root: Path, monkeypatch: pytest.MonkeyPatch, caught: dict) -> None:
     elsewhere = tmp_path / "elsewhere"
@@ -203,6 +204,7 @@ def test_typed_and_config_options_beat_the_checkpoint_and_paths_never_come_from_
     assert not elsewhere.exists()
 
 
+@pytest.mark.slow
 def test_the_network_shape_comes_from_the_checkpoint_with_a_notice(
         cli_ckpt: Path, tmp_path: Path, generated_root: Path, monkeypatch: pytest.MonkeyPatch, caught: dict,
         capsys: pytest.CaptureFixture[str]) -> None:
@@ -221,6 +223,7 @@ def test_the_network_shape_comes_from_the_checkpoint_with_a_notice(
     assert caught["model"].model.init_args["kernels"] == "reference"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("option", ["--model.init_args.model.init_args.hidden", "--model.model.hidden"])
 def test_a_typed_network_shape_that_differs_from_the_checkpoint_is_refused(
         cli_ckpt: Path, tmp_path: Path, generated_root: Path, monkeypatch: pytest.MonkeyPatch, caught: dict,
@@ -246,6 +249,7 @@ def test_ckpt_path_last_without_a_last_checkpoint_is_an_error(
     assert "nope.ckpt: no such checkpoint file" in capsys.readouterr().err and "fn" not in caught
 
 
+@pytest.mark.slow
 def test_ckpt_path_last_is_the_newest_last_checkpoint_of_the_run(
         cli_ckpt: Path, tmp_path: Path, generated_root: Path, monkeypatch: pytest.MonkeyPatch, caught: dict) -> None:
     import os
@@ -291,6 +295,7 @@ def test_resuming_a_network_of_another_size_is_one_line_saying_what_to_do() -> N
 # ---- item 12 / 13: where outputs go, and saying so -----------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", ["av1.yaml", "demo.yaml"])
 def test_default_root_dir_moves_every_output(config: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from lightning.pytorch import LightningDataModule, LightningModule
@@ -349,6 +354,7 @@ def _config_sets() -> list[list[str]]:
     return sets
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("configs", _config_sets(), ids=lambda c: "+".join(c))
 def test_the_checkpoint_of_every_config_loads(configs: list[str], tmp_path: Path,
                                               monkeypatch: pytest.MonkeyPatch) -> None:

@@ -33,6 +33,7 @@ AV2 = dict(hist_steps=50, future_steps=60, num_modes=6, lane_attr_dim=34, num_ag
            dilations=[1, 2, 4, 8])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config, want", [("av1.yaml", AV1), ("av2.yaml", AV2), ("demo.yaml", AV1)])
 def test_network_takes_the_data_fixed_arguments_from_the_data(config: str, want: dict,
                                                              monkeypatch: pytest.MonkeyPatch, tmp_path: Path
@@ -48,6 +49,7 @@ def test_dataset_kwargs_come_from_the_config(monkeypatch: pytest.MonkeyPatch, tm
     assert cli.datamodule.extra_dataset_kwargs == {"map_dir": "/maps", "log": False}
 
 
+@pytest.mark.slow
 def test_data_override_reaches_the_network(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     cli = build(monkeypatch, tmp_path, "-c", str(CONF / "av1.yaml"), "--data.init_args.dilations", "[1, 2]",
                 "--data.init_args.num_modes", "3")
@@ -127,6 +129,7 @@ def test_conf_ablation_holds_exactly_the_rows_of_tables_i_and_ii() -> None:
     assert sorted(p.stem for p in (CONF / "ablation").glob("*.yaml")) == sorted([*TABLE_I, *TABLE_II])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dataset", ["av1", "av2"])
 @pytest.mark.parametrize("row", [*TABLE_I, *TABLE_II])
 def test_every_row_composes_with_the_dataset_configs(row: str, dataset: str,
@@ -140,6 +143,7 @@ def test_every_row_composes_with_the_dataset_configs(row: str, dataset: str,
     assert net.init_args == {**net.init_args, **(AV1 if dataset == "av1" else AV2)}  # and the dataset's
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dataset", ["av1", "av2"])
 def test_experiment_overlays_compose_with_the_dataset_configs(dataset: str, monkeypatch: pytest.MonkeyPatch,
                                                               tmp_path: Path) -> None:

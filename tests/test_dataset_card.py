@@ -52,6 +52,7 @@ def rows(summary: Summary) -> dict[str, str]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:std")  # PyG's std of a one-scene split
 @pytest.mark.parametrize("cls", [Argoverse1Dataset, Argoverse2Dataset], ids=["av1", "av2"])
 def test_stats_tables_are_those_of_the_shared_samples(cls: type, shared_data: Path,

@@ -82,6 +82,7 @@ def _rows(heads_fde: list[float], endpoint: float, trajectory: float) -> dict[st
     return {row: {key: value for key in heads.KEYS} for row, value in rows.items()}
 
 
+@pytest.mark.slow
 def test_summary_over_checkpoints_pairs_the_clusterings() -> None:
     per_ckpt = [_rows([3.0, 2.0], 2.9, 2.8), _rows([2.6, 2.8], 2.7, 2.5), _rows([2.2, 2.4], 2.4, 2.25)]
     text = heads.format_summary(per_ckpt)

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 import numpy as np
-import pytest
 import torch
 from torch import nn
 

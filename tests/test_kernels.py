@@ -71,6 +71,7 @@ def _real_scenes(av1_root: Path, av2_root: Path, which: str, count: int) -> list
     return [transform(build_av2_scene(f)) for f in folders[:count]]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("which", ["av1", "av2"])
 def test_reference_and_fused_agree_on_real_scenes(av1_root: Path, av2_root: Path, which: str,
@@ -312,6 +313,7 @@ def test_parameter_edits_in_place_are_seen_by_both_backends():
         assert not torch.allclose(stepped, before) and not torch.allclose(edited, stepped)
 
 
+@pytest.mark.slow
 def test_torch_compile_of_the_reference_model_runs_inference():
     data = random_scene(3, 30)
     del data["lane", "to", "mode"], data["mode"]
@@ -404,6 +406,7 @@ def test_edge_chunks_cover_every_edge_once():
     assert got == list(zip(edges.src.tolist(), edges.dst.tolist()))
 
 
+@pytest.mark.slow
 def test_cli_fit_and_test_with_reference_kernels(generated_root: Path, tmp_path: Path,
                                                  monkeypatch: pytest.MonkeyPatch):
     """``kernels: reference`` from YAML trains and tests end to end."""

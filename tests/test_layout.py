@@ -27,6 +27,7 @@ def test_plot_callback_is_a_plain_class_built_from_the_configs_yaml() -> None:
     assert type(callback) is PlotCallback and (callback.every_n_epochs, callback.num_scenes) == (5, 2)
 
 
+@pytest.mark.slow
 def test_importing_the_drawing_does_not_import_lightning() -> None:
     code = "import sys, proin_pyg.viz; print(any(m.startswith('lightning') for m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

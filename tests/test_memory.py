@@ -116,6 +116,7 @@ def _cli(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, *configs: str):
                                  "--trainer.callbacks", "[]"])
 
 
+@pytest.mark.slow
 def test_allocator_is_tuned_only_when_asked(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     calls: list[int] = []
     monkeypatch.setattr(memory, "keep_freed_memory",
@@ -194,6 +195,7 @@ print(os.read(out_r, 64).decode())
 """
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not GLIBC or not Path("/proc/self/smaps_rollup").is_file(), reason="glibc Linux, /proc")
 def test_loader_workers_do_not_keep_the_trainers_rewritten_heap(tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

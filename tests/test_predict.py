@@ -79,6 +79,7 @@ def test_forecast_raw_av1_csv_and_av2_folder(shared_data: Path, tmp_path: Path) 
     assert np.asarray(record["agents"][0]["trajectories"]).shape == (6, 60, 2)
 
 
+@pytest.mark.slow
 def test_plot_command_writes_scene_and_attention_pngs(generated_root: Path, cli_ckpt: Path,
                                                      tmp_path: Path) -> None:
     main(["plot", "--ckpt", str(cli_ckpt), "--dataset", "av1", "--root", str(generated_root), "--split", "val",
@@ -88,6 +89,7 @@ def test_plot_command_writes_scene_and_attention_pngs(generated_root: Path, cli_
     assert all(imread(tmp_path / "plots" / p).size > 0 for p in pngs)
 
 
+@pytest.mark.slow
 def test_predict_writes_the_av2_challenge_parquet(shared_data: Path, tmp_path: Path,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     import shutil

@@ -5,7 +5,6 @@ import json
 import re
 import pickle
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -183,15 +182,14 @@ def test_load_city_map_is_cached(fixture_map_dir: Path) -> None:
         av1.load_city_map(fixture_map_dir, "MIA")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("city,lanes,points,succ,left", [("MIA", 12574, 125007, 14238, 3397),
                                                          ("PIT", 4952, 49245, 5829, 1188)])
 def test_real_city_maps(av1_root: Path, city: str, lanes: int, points: int, succ: int,
                         left: int) -> None:
-    """Counts from map_files/README.md; bbox table rows = centerline box +- 1 m (README)."""
-    start = time.perf_counter()
+    """Counts from map_files/README.md; bbox table rows = centerline box +- 1 m (README). (How fast
+    a city parses is the bench's to say: bench/data.py.)"""
     city_map = av1.Av1CityMap(av1_root / "map_files", city)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 4.0, f"parse took {elapsed:.2f} s"
     lm = city_map.lanes
     assert (lm.num_lanes, lm.points.shape[0], lm.suc.shape[1], int((lm.left >= 0).sum())) == (
         lanes, points, succ, left)
@@ -301,6 +299,7 @@ def _dedup(pts: np.ndarray) -> np.ndarray:
     return pts[keep]
 
 
+@pytest.mark.slow
 def test_av2_centerlines_match_reference_and_stored(av2_root: Path) -> None:
     checked = 0
     for folder in av2_dirs(av2_root):

@@ -48,6 +48,7 @@ def test_every_project_checkpoint_loads_with_weights_only(cli_ckpt: Path) -> Non
         assert not ProInModule.load(path).training
 
 
+@pytest.mark.slow
 def test_hostile_checkpoint_is_refused_before_it_runs(cli_ckpt: Path, tmp_path: Path,
                                                       generated_root: Path) -> None:
     path, sentinel = hostile_checkpoint(cli_ckpt, tmp_path)
@@ -63,6 +64,7 @@ def test_hostile_checkpoint_is_refused_before_it_runs(cli_ckpt: Path, tmp_path: 
     assert not sentinel.exists()
 
 
+@pytest.mark.slow
 def test_lightning_test_loads_a_project_checkpoint_with_weights_only(
         cli_ckpt: Path, generated_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import lightning.pytorch as pl
@@ -300,6 +302,7 @@ def test_lightning_test_with_the_constant_velocity_baseline(generated_root: Path
     assert metrics["test_minFDE_1"] == pytest.approx(metrics["branch_fde"][0], rel=1e-5)
 
 
+@pytest.mark.slow
 def test_stages_process_only_their_splits(generated_root: Path, tmp_path: Path) -> None:
     """fit: train + val; predict on a leaderboard-only root (just the test split) works."""
     import shutil

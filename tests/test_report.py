@@ -62,6 +62,7 @@ def test_extremes_order() -> None:
     assert report.extremes(rows, 0) == ([], [])
 
 
+@pytest.mark.slow
 def test_lightning_test_writes_per_scenario_csv_matching_the_metrics(generated_root: Path,
                                                                      tmp_path: Path) -> None:
     pl.seed_everything(0)

@@ -49,6 +49,7 @@ def fit(root: Path, folder: Path, epochs: int, ckpt: str | None = None) -> ProIn
     return module
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("epochs", [3])
 def test_resume_with_workers_equals_uninterrupted(generated_root: Path, tmp_path: Path, epochs: int) -> None:
     """Kill = stop after epoch 0 (max_epochs 1); resume from its last.ckpt; compare weights exactly."""

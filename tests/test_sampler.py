@@ -10,7 +10,7 @@ import pytest
 
 import proin_pyg.data.datasets as datasets_mod
 import proin_pyg.data.processing as processing
-from proin_pyg.data import Argoverse2Dataset, ScenarioDataModule
+from proin_pyg.data import ScenarioDataModule
 from proin_pyg.data.sampler import BudgetBatchSampler
 
 

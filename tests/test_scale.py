@@ -3,13 +3,9 @@ parent's batched result handling writes the same processed folder; a reopen list
 No timed assertions: the costs are counted (calls, listings), the timings are bench/README.md's."""
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
-import pytest
-
-import proin_pyg.data.processing as processing
 from proin_pyg.data import Argoverse1Dataset, Argoverse2Dataset
 
 

@@ -201,6 +201,7 @@ def test_bad_scene_input(case: str, problem: str) -> None:
 # ----------------------------------------------------------------------------------------------
 # batching
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_batching_increments_mode_agent_index(av1_root: Path) -> None:
     files = sorted((av1_root / "forecasting_sample" / "data").glob("*.csv"))[:2]
     graphs = [scene.build_av1_scene(f, av1_root / "map_files") for f in files]
@@ -270,6 +271,7 @@ def check_against_raw(data: scene.ScenarioGraph, raw: pd.DataFrame, num_hist: in
                 assert not ag.y[i, k].any()
 
 
+@pytest.mark.slow
 def test_real_av1_scenes(av1_root: Path) -> None:
     files = sorted((av1_root / "forecasting_sample" / "data").glob("*.csv")) + sorted(
         (av1_root / "train" / "data").glob("*.csv"))
@@ -301,6 +303,7 @@ def test_real_av1_scenes(av1_root: Path) -> None:
         assert ln.x.shape[1] == 8
 
 
+@pytest.mark.slow
 def test_real_av2_scenes(av2_root: Path) -> None:
     dirs = sorted(p for split in ("train", "val", "test") for p in (av2_root / split).iterdir())
     for folder in dirs:

@@ -231,6 +231,7 @@ def test_av1_no_collisions(av1_dir: Path) -> None:
         assert min_pair_distance(pos) > 1.5, path.name
 
 
+@pytest.mark.slow
 def test_av1_focal_agents_often_turn(tmp_path: Path) -> None:
     generate("av1", tmp_path, 40, seed=11, splits={"train": 1.0}, city_grid=8)
     turns = 0
@@ -328,6 +329,7 @@ def _digest(root: Path) -> dict[str, str]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["av1", "av2"])
 def test_same_seed_same_bytes(tmp_path: Path, fmt: str) -> None:
     generate(fmt, tmp_path / "a", 6, seed=5, city_grid=6)

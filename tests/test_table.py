@@ -124,6 +124,7 @@ def test_report_prints_what_the_folder_holds(tmp_path: Path, capsys: pytest.Capt
     assert not (tmp_path / "one_stage").exists()
 
 
+@pytest.mark.slow
 def test_report_pairs_against_the_named_reference(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     for label, fdes in {"full": (2.0, 3.0), "base": (2.5, 2.5), "arm": (2.25, 2.75)}.items():
         for seed, fde in enumerate(fdes):

@@ -42,6 +42,7 @@ def trainer(tmp_path: Path, **kw) -> pl.Trainer:
     return pl.Trainer(**args)
 
 
+@pytest.mark.slow
 def test_cli_fit_two_batches_then_test_writes_metrics(generated_root: Path, tmp_path: Path,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
@@ -89,6 +90,7 @@ def stage1_losses(root: Path, steps: int, bf16: bool = False) -> list[float]:
     return losses
 
 
+@pytest.mark.slow
 def test_loss_on_fixed_batch_halves_within_50_steps(generated_root: Path) -> None:
     losses = stage1_losses(generated_root, 50)
     assert min(losses[-5:]) <= 0.5 * losses[0], losses
@@ -113,6 +115,7 @@ def test_save_load_predict_gives_identical_outputs(generated_root: Path, tmp_pat
     assert a["traj"].dtype == torch.float64 and a["traj"].shape == (4, 6, 30, 2)
 
 
+@pytest.mark.slow
 def test_resumed_run_ends_with_the_same_weights(generated_root: Path, tmp_path: Path) -> None:
     def run(epochs: int, ckpt: str | None = None, save: Path | None = None) -> ProInModule:
         pl.seed_everything(7)

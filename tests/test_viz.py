@@ -192,6 +192,7 @@ class _FakeModel(torch.nn.Module):
                               "m2a_m": [(mode_ei, w)]}}
 
 
+@pytest.mark.slow
 def test_scene_outputs_and_callback(tmp_path):
     from torch_geometric.data import Batch
 
