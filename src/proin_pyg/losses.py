@@ -22,8 +22,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from proin_pyg.worlds import first_of_scene
+
 __all__ = [
     "ProInLoss",
+    "WorldLoss",
     "allocation_loss",
     "allocation_weights",
     "best_mode",
@@ -34,6 +37,8 @@ __all__ = [
     "has_future",
     "reg_l1_loss",
     "smooth_l1",
+    "world_best",
+    "world_endpoint_errors",
 ]
 
 
@@ -203,6 +208,11 @@ def allocation_loss(
         scalar.
     """
     w = allocation_weights(traj, y, y_valid, zeta, varsigma)  # [N, K]
+    return _weighted_allocation(traj, y, y_valid, w)
+
+
+def _weighted_allocation(traj: Tensor, y: Tensor, y_valid: Tensor, w: Tensor) -> Tensor:
+    """eq. (reg2)'s sum with given weights w [N, K] (see :func:`allocation_loss`)."""
     err = smooth_l1(traj - y.unsqueeze(1)) * w.unsqueeze(-1)  # [N, K, F]
     weighted = torch.where(y_valid.unsqueeze(1), err, 0.0).sum()
     return _safe_div(weighted, y_valid.sum() * traj.shape[1])
@@ -292,3 +302,101 @@ class ProInLoss(nn.Module):
             f"margin={self.margin}, eta={self.eta}, zeta={self.zeta}, varsigma={self.varsigma}, "
             f"alpha={self.alpha}, beta={self.beta}, brier_norm={self.brier_norm!r}"
         )
+
+
+# ----------------------------------------------------------------------------------------------
+# world level (the joint decoder, docs/choices.md "joint decoder")
+# ----------------------------------------------------------------------------------------------
+def world_endpoint_errors(traj: Tensor, y: Tensor, y_valid: Tensor, scene: Tensor, scored: Tensor,
+                          num_scenes: int, squared: bool = False) -> tuple[Tensor, Tensor]:
+    """Mean endpoint error of every world over the scene's selecting agents.
+
+    The selecting agents S_b of scene b are its scored agents with a valid future step; a scene
+    without one selects by all its agents with a valid step. ``E_b^k = 1/|S_b| Σ_{i∈S_b} e_i^k``
+    with e the endpoint distance (``squared``: its square) at each agent's last valid step.
+
+    Args:
+        traj: [N, K, F, 2]; y: [N, F, 2]; y_valid: bool [N, F]; scene: long [N] in [0, B);
+        scored: bool [N]; num_scenes: B.
+
+    Returns:
+        (E [B, K], has_world bool [B]: scenes with a selecting agent).
+    """
+    live = has_future(y_valid)
+    sq = endpoint_errors(traj, y, y_valid)
+    err = sq if squared else sq.sqrt()
+    zeros = err.new_zeros(num_scenes)
+    n_scored = zeros.index_add(0, scene, (live & scored).to(err.dtype))
+    pick = live & (scored | (n_scored[scene] == 0))  # scored ones, else every live agent
+    count = zeros.index_add(0, scene, pick.to(err.dtype))
+    total = err.new_zeros(num_scenes, err.shape[1]).index_add(0, scene, torch.where(pick[:, None], err, 0.0))
+    return total / count.clamp(min=1.0)[:, None], count > 0
+
+
+@torch.no_grad()
+def world_best(traj: Tensor, y: Tensor, y_valid: Tensor, scene: Tensor, scored: Tensor,
+               num_scenes: int) -> tuple[Tensor, Tensor]:
+    """k̂_b: the world with the smallest mean endpoint error (first minimum), and has_world [B]
+    (see :func:`world_endpoint_errors`)."""
+    err, has_world = world_endpoint_errors(traj, y, y_valid, scene, scored, num_scenes)
+    return err.argmin(dim=-1), has_world
+
+
+class WorldLoss(ProInLoss):
+    """The world-level objective of the joint decoder: ``L = L_cls^W + L_reg^W``.
+
+    Per scene b: k̂_b = argmin_k E_b^k (mean endpoint error over its scored agents,
+    :func:`world_best`). Every supervised agent i of scene b is regressed toward its world-k̂_b
+    trajectory (eq:L_1 and eq:reg3 with k̂_i := k̂_b); eq:reg2's allocation weights are the world's,
+    ``w_b^k = softmax_k(ζ / (ς + Ē_b^k))`` with Ē the mean *squared* endpoint error; eq:cls runs over
+    the B scenes with the world probabilities s_b^k (N -> B scenes with a selecting agent).
+    Same arguments as :class:`ProInLoss`; equations and config names in docs/choices.md.
+    """
+
+    world_level = True  #: the module passes ``scene``, ``scored`` and ``num_scenes``
+
+    def forward(  # type: ignore[override]
+        self, traj: Tensor, prob: Tensor, y: Tensor, y_valid: Tensor, stage: int,
+        scene: Tensor | None = None, scored: Tensor | None = None, num_scenes: int | None = None,
+    ) -> dict[str, Tensor]:
+        """Compute every term and the stage's total.
+
+        Args:
+            traj: [N, K, F, 2]; y: [N, F, 2]; y_valid: bool [N, F] (the supervised steps).
+            prob: [N, K] each agent's scene's world probabilities (the joint decoder's output:
+                equal rows within a scene; the first agent's row is the scene's), or [B, K].
+            stage: 1 or 2.
+            scene: long [N] (None: one scene); scored: bool [N] (None: all agents);
+            num_scenes: B (None: from ``scene``, one host sync).
+
+        Returns:
+            as :meth:`ProInLoss.forward`.
+        """
+        if stage not in (1, 2):
+            raise ValueError(f"stage must be 1 or 2, got {stage}")
+        n = traj.shape[0]
+        if scene is None:
+            scene = torch.zeros(n, dtype=torch.long, device=traj.device)
+        if scored is None:
+            scored = torch.ones(n, dtype=torch.bool, device=traj.device)
+        if num_scenes is None:
+            num_scenes = int(scene.max()) + 1 if n else 0
+        if prob.shape[0] != num_scenes:
+            prob = prob[first_of_scene(scene, num_scenes).clamp(max=max(n - 1, 0))]
+        best_w, has_world = world_best(traj, y, y_valid, scene, scored, num_scenes)  # [B]
+        best = best_w[scene]  # [N]
+        with torch.no_grad():
+            sq, _ = world_endpoint_errors(traj, y, y_valid, scene, scored, num_scenes, squared=True)
+            w = (self.zeta / (self.varsigma + sq)).softmax(dim=-1)[scene]  # [N, K]
+        out = {
+            "cls": cls_loss(prob, best_w, has_world[:, None], self.margin, self.eta, self.brier_norm),
+            "reg_l1": reg_l1_loss(traj, y, y_valid, best),
+            "reg_a": _weighted_allocation(traj, y, y_valid, w),
+            "reg_e": endpoint_loss(traj, y, y_valid, best),
+        }
+        reg = out["reg_l1"]
+        if stage == 2:
+            reg = reg + self.alpha * out["reg_a"] + self.beta * out["reg_e"]
+        out["reg"] = reg
+        out["loss"] = out["cls"] + reg
+        return out

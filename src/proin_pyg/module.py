@@ -31,6 +31,9 @@ from proin_pyg.metrics import BranchStats, forecasting_metric_collection, non_fi
 from proin_pyg.network_fit import DATA_FIXED_ARGS, network_mismatches
 from proin_pyg.registry import RUNTIME_ARGS, check_hyper_parameters, init_args_problem, network_class
 from proin_pyg.report import ScenarioReport
+from proin_pyg.report_worlds import WorldReport, count_columns, merge_rows, world_columns
+from proin_pyg.metrics_multi import world_metric_collection
+from proin_pyg.worlds import num_scenes, scene_index, scored_agents, world_probabilities
 from proin_pyg.report import finite_or_none as _finite_or_none  # noqa: F401 (its former name)
 from proin_pyg.scenario_names import scenario_names
 from proin_pyg.schedule import PAPER_LR_SCHEDULE, PAPER_STAGE2_START, lr_at, validate_schedule
@@ -61,6 +64,12 @@ class ProInModule(LightningModule):
             on what ran before it and a resumed run is identical to an uninterrupted one.
         ensemble_features: what the self-ensemble's k-means clusters (``num_heads > 1``): the
             forecasts' ``"endpoint"`` (default) or whole ``"trajectory"`` (:mod:`proin_pyg.ensemble`).
+        multi_agent: also evaluate the Argoverse 2 multi-agent task (:mod:`proin_pyg.metrics_multi`):
+            mode k of every scored agent is world k, with the scored agents' mean probability
+            (:func:`proin_pyg.worlds.world_probabilities`; for the joint decoder its world
+            probability). Logs ``val_avgMinFDE_6``, ... and ``test_avgMinADE_6``, ...
+            (``test_metrics.json``) and adds the columns of :mod:`proin_pyg.report_worlds` to
+            ``test_per_scenario.csv``; the focal agent's metrics stay beside them.
     """
 
     def __init__(
@@ -76,6 +85,7 @@ class ProInModule(LightningModule):
         reseed_every_epoch: bool = True,
         test_plots: int = 3,
         ensemble_features: Literal["endpoint", "trajectory"] = "endpoint",
+        multi_agent: bool = False,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["model", "loss"])
@@ -95,6 +105,11 @@ class ProInModule(LightningModule):
         self.test_metrics = forecasting_metric_collection(miss_threshold=miss_threshold).clone(prefix="test_")
         self.test_branches = BranchStats(num_modes=int(getattr(model, "num_modes", 6)))
         self.test_report = ScenarioReport(miss_threshold, test_plots)
+        self.multi_agent = bool(multi_agent)
+        if self.multi_agent:
+            self.val_worlds = world_metric_collection(miss_threshold=miss_threshold).clone(prefix="val_")
+            self.test_worlds = world_metric_collection(miss_threshold=miss_threshold).clone(prefix="test_")
+            self.test_world_report = WorldReport(miss_threshold)
         self.skipped_batches = 0
         #: focal agents with / without a complete future, bad batches, non-finite forecasts
         self._test_counts = [0, 0, 0, 0]
@@ -244,8 +259,10 @@ class ProInModule(LightningModule):
         if self.supervise == "focal":
             supervised = supervised & agent.is_focal.unsqueeze(1)
         terms: dict[str, Tensor] = {}
+        worlds = ({"scene": scene_index(agent), "scored": scored_agents(agent), "num_scenes": num_scenes(clean)}
+                  if getattr(self.loss, "world_level", False) else {})
         for h in range(out.traj.shape[0]):
-            head_terms = self.loss(out.traj[h], out.prob[h], agent.y, supervised, stage=self.stage)
+            head_terms = self.loss(out.traj[h], out.prob[h], agent.y, supervised, stage=self.stage, **worlds)
             for name, value in head_terms.items():
                 terms[name] = terms.get(name, 0.0) + value / out.traj.shape[0]
         flags = torch.cat([bad_inputs, ~supervised.any().reshape(1)])
@@ -294,6 +311,8 @@ class ProInModule(LightningModule):
             self._test_counts[2] += where == "test"
             return
         traj, prob = self.predict_modes(batch)
+        if self.multi_agent:
+            self._evaluate_worlds(batch, traj, prob, where)
         traj, prob, y = focal_predictions(batch, traj, prob)
         valid = batch["agent"].y_valid[batch["agent"].is_focal].all(dim=1)
         if where == "test":
@@ -309,18 +328,34 @@ class ProInModule(LightningModule):
             self.test_report.update(batch, focal_scenes(batch)[valid], traj[valid], prob[valid],
                                     y[valid])
 
+    def _evaluate_worlds(self, batch: HeteroData, traj: Tensor, prob: Tensor, where: str) -> None:
+        """Multi-agent metrics of the batch's scenes: traj [N, K, F, 2], prob [N, K] of all agents."""
+        agent = batch["agent"]
+        scene, scored = scene_index(agent), scored_agents(agent)
+        worlds = world_probabilities(prob, scene, scored, num_scenes(batch))  # [B, K]
+        args = (traj[scored], worlds, agent.y[scored], agent.y_valid[scored], scene[scored])
+        (self.test_worlds if where == "test" else self.val_worlds).update(*args)
+        if where == "test":
+            self.test_world_report.update(batch, *args)
+
     def validation_step(self, batch: HeteroData, batch_idx: int) -> None:
         self._evaluate(batch, self.val_metrics, "val")
 
     def on_validation_epoch_end(self) -> None:
         self.log_dict(self.val_metrics.compute(), prog_bar=True)
         self.val_metrics.reset()
+        if self.multi_agent:
+            self.log_dict(self.val_worlds.compute())
+            self.val_worlds.reset()
 
     def test_step(self, batch: HeteroData, batch_idx: int) -> None:
         self._evaluate(batch, self.test_metrics, "test")
 
     def on_test_epoch_start(self) -> None:
         self._test_counts = [0, 0, 0, 0]
+        if self.multi_agent:
+            self.test_worlds.reset()
+            self.test_world_report.reset()
 
     def on_test_epoch_end(self) -> None:
         """Write ``test_metrics.json``, the per-scenario CSV and the plots (rank 0; :mod:`proin_pyg.report`).
@@ -347,18 +382,26 @@ class ProInModule(LightningModule):
                         "left out of minADE / minFDE / brier-minFDE (non_finite in %s)", broken, scored,
                         report.CSV_NAME)
         values = self.test_metrics.compute()
+        if self.multi_agent:
+            values = {**values, **self.test_worlds.compute()}
+            self.test_worlds.reset()
         self.log_dict(values)
         fde, hit = self.test_branches.compute()
         self.test_metrics.reset()
         self.test_branches.reset()
         rows = self.test_report.gathered_rows()  # every process takes part in the gather
         self.test_report.reset()
+        extra: dict[str, Any] = {}
+        if self.multi_agent:
+            rows = merge_rows(rows, self.test_world_report.gathered_rows())
+            self.test_world_report.reset()
+            extra = {"extra_columns": world_columns(), "int_columns": count_columns()}
         if self.trainer.is_global_zero:
             loaders = self.trainer.test_dataloaders
             loader = loaders[0] if isinstance(loaders, (list, tuple)) else loaders
             report.write_test_results(self._results_dir(), values, counts_entry, fde, hit, rows,
                                       self.model, loader, self.test_report.num_plots, self.device,
-                                      self.trainer)
+                                      self.trainer, **extra)
 
     def _results_dir(self) -> Path:
         """Where ``test`` writes: ``metrics_dir``, else the logger's folder, else ``.``."""

@@ -30,7 +30,7 @@ import json
 import logging
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -123,23 +123,30 @@ class ScenarioReport:
         return [row for part in parts for row in part]
 
 
-def write_csv(rows: Sequence[Sequence[Any]], path: Path) -> Path:
-    """Write the rows (see :func:`columns`) atomically; floats with 6 decimals (a missing value,
-    NaN, as an empty cell), flags as 0/1."""
-    header = columns()
-    flags = {i for i, name in enumerate(header) if name.startswith("miss_") or name == "non_finite"}
+def write_csv(rows: Sequence[Sequence[Any]], path: Path, extra_columns: Sequence[str] = (),
+              int_columns: Collection[str] = ()) -> Path:
+    """Write the rows (see :func:`columns`, then ``extra_columns``) atomically; floats with 6
+    decimals (a missing value, NaN, as an empty cell), flags as 0/1 and ``int_columns`` as
+    integers (empty where missing)."""
+    header = columns() + list(extra_columns)
+    flags = {i for i, name in enumerate(header)
+             if name.startswith("miss_") or name == "non_finite" or name in int_columns}
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(header)
             for row in rows:
-                writer.writerow([int(v) if i in flags else (_cell(v) if isinstance(v, float) else v)
+                writer.writerow([_int_cell(v) if i in flags else (_cell(v) if isinstance(v, float) else v)
                                  for i, v in enumerate(row)])
     return path
 
 
 def _cell(value: float) -> str:
     return f"{value:.6f}" if math.isfinite(value) else ""
+
+
+def _int_cell(value: Any) -> Any:
+    return "" if isinstance(value, float) and not math.isfinite(value) else int(value)
 
 
 def extremes(rows: Sequence[Sequence[Any]], num: int) -> tuple[list[str], list[str]]:
@@ -241,11 +248,13 @@ def write_metrics(payload: dict[str, Any], folder: Path) -> Path:
 
 
 def write_scenarios(rows: Sequence[Sequence[Any]], folder: Path, model: torch.nn.Module, loader: Any,
-                    num_plots: int, device: torch.device, trainer: Any = None) -> None:
-    """``test_per_scenario.csv`` and the plots of the worst and best scenes (:func:`plot_extremes`);
-    a plotting failure is a warning, never a failed test run."""
+                    num_plots: int, device: torch.device, trainer: Any = None,
+                    extra_columns: Sequence[str] = (), int_columns: Collection[str] = ()) -> None:
+    """``test_per_scenario.csv`` (:func:`write_csv`) and the plots of the worst and best scenes
+    (:func:`plot_extremes`); a plotting failure is a warning, never a failed test run."""
     folder = Path(folder)
-    print(f"per-scenario results written to {write_csv(rows, folder / CSV_NAME)}")
+    path = write_csv(rows, folder / CSV_NAME, extra_columns, int_columns)
+    print(f"per-scenario results written to {path}")
     try:
         paths = plot_extremes(model, loader, rows, num_plots, folder / PLOT_DIR, device, trainer)
     except Exception as err:  # the metrics are written; plots must not fail the run
@@ -257,11 +266,13 @@ def write_scenarios(rows: Sequence[Sequence[Any]], folder: Path, model: torch.nn
 
 def write_test_results(folder: Path, values: dict[str, Any], counts: dict[str, int], fde: Tensor,
                        hit: Tensor, rows: Sequence[Sequence[Any]], model: torch.nn.Module, loader: Any,
-                       num_plots: int, device: torch.device, trainer: Any = None) -> None:
+                       num_plots: int, device: torch.device, trainer: Any = None,
+                       extra_columns: Sequence[str] = (), int_columns: Collection[str] = ()) -> None:
     """Print Table III (per-branch FDE / hit rate), write ``test_metrics.json`` (the metric
-    ``values``, ``counts``, the branches' FDE and hit rate) and :func:`write_scenarios`."""
+    ``values``, ``counts``, the branches' FDE and hit rate) and :func:`write_scenarios` (with
+    ``extra_columns`` after the focal ones: the multi-agent ones of :mod:`proin_pyg.report_worlds`)."""
     print("\nPer-branch FDE / Hit Rate (Table III):\n" + format_branch_table(fde, hit))
     write_metrics({**{k: float(v) for k, v in values.items()}, "ground_truth": True, **counts,
                    "branch_fde": fde.reshape(-1).tolist(), "branch_hit_rate": hit.reshape(-1).tolist()},
                   folder)
-    write_scenarios(rows, folder, model, loader, num_plots, device, trainer)
+    write_scenarios(rows, folder, model, loader, num_plots, device, trainer, extra_columns, int_columns)

@@ -96,6 +96,11 @@ class ScenarioDataset(Dataset):
             (:class:`~proin_pyg.data.scene.SceneLimits`, defaults far above the real scenes'); a
             scene beyond one is a counted skip. Not part of the folder's hash: a change applies to
             the processed scenes from their recorded sizes, and retries the skips it concerns.
+        keep_scored: keep every scored agent, wherever it is, with the lanes within
+            ``scored_margin`` m of it (the crop widens for that scene:
+            :func:`~proin_pyg.data.scene_builder.scored_crop`; the multi-agent task). Part of the
+            folder's hash only when on.
+        scored_margin: metres of lanes kept around the farthest scored agent (``keep_scored``).
 
     A processed scene whose raw input's size or mtime changed since it was built (the CSV, or a
     file of the AV2 scenario folder: parquet, map JSON) is rebuilt when the dataset is opened; the
@@ -117,8 +122,10 @@ class ScenarioDataset(Dataset):
                  processed_root: str | os.PathLike | None = None,
                  max_agents: int = SceneLimits.max_agents,
                  max_lane_nodes: int = SceneLimits.max_lane_nodes,
-                 max_relation_edges: int = SceneLimits.max_relation_edges) -> None:
+                 max_relation_edges: int = SceneLimits.max_relation_edges,
+                 keep_scored: bool = False, scored_margin: float = 50.0) -> None:
         self.split = str(split)
+        self.keep_scored, self.scored_margin = bool(keep_scored), float(scored_margin)
         self.limits = SceneLimits(int(max_agents), int(max_lane_nodes), int(max_relation_edges))
         self.processed_root = None if processed_root is None else os.path.abspath(processed_root)
         self.dilations = tuple(int(d) for d in (dilations or self.default_dilations))
@@ -161,7 +168,8 @@ class ScenarioDataset(Dataset):
     def _build_args(self) -> tuple[Callable[..., ScenarioGraph], dict[str, Any]]:
         """:meth:`_builder` with this dataset's size caps."""
         build, kwargs = self._builder()
-        return build, {**kwargs, "limits": self.limits}
+        scored = {"keep_scored": True, "scored_margin": self.scored_margin} if self.keep_scored else {}
+        return build, {**kwargs, "limits": self.limits, **scored}
 
     def _bad_ids(self) -> dict[str, str]:
         """{raw input: problem} of inputs whose name cannot be a scenario id, found from the split
@@ -266,7 +274,8 @@ class ScenarioDataset(Dataset):
                 "dilations": list(self.dilations), "crop": self.crop, "num_hist": self.num_hist,
                 "num_future": self.num_future,
                 "pre_transform": transform_key(self.pre_transform),
-                **({"root": os.path.abspath(self.root)} if self.processed_root else {})}
+                **({"root": os.path.abspath(self.root)} if self.processed_root else {}),
+                **({"keep_scored": True, "scored_margin": self.scored_margin} if self.keep_scored else {})}
 
     def config_hash(self) -> str:
         text = json.dumps(self.config(), sort_keys=True)

@@ -10,7 +10,10 @@ at T (AV2), else the last history displacement >= 1 cm, else the identity.
 
 Crop: the closed square ``|x| <= crop and |y| <= crop`` in the scene frame. Agents are kept when
 observed at T and inside it (the focal always); lanes when any centerline point is inside it (all of
-their segments are kept). Lane relations to lanes outside the crop are dropped.
+their segments are kept). Lane relations to lanes outside the crop are dropped. With
+``keep_scored`` (the multi-agent task) the square widens to ``max(crop, s + scored_margin)``, s the
+largest ``max(|x|, |y|)`` of a scored agent observed at T, so every scored agent is kept with the lanes
+within ``scored_margin`` of it (:func:`scored_crop`); the size caps of :class:`SceneLimits` still apply.
 """
 from __future__ import annotations
 
@@ -201,6 +204,18 @@ def _agents(tracks: Tracks, origin: np.ndarray, inv: np.ndarray, num_hist: int, 
                 type=np.array(types, dtype=np.int64), track_id=[tracks.track_ids[i] for i in keep])
 
 
+def scored_crop(tracks: Tracks, origin: np.ndarray, inv: np.ndarray, num_hist: int, crop: float,
+                margin: float) -> float:
+    """The half side that keeps every scored agent observed at T with ``margin`` metres around it:
+    ``max(crop, max over those agents of max(|x|, |y|) + margin)`` (scene frame)."""
+    t = num_hist - 1
+    pick = tracks.scored & tracks.valid[:, t]
+    if not pick.any():
+        return float(crop)
+    at_t = (tracks.positions[pick, t] - origin) @ inv
+    return float(max(crop, np.abs(at_t).max() + margin))
+
+
 def _check_tracks(tracks: Tracks, num_hist: int, num_future: int) -> None:
     src = tracks.source
     if tracks.num_steps not in (num_hist, num_hist + num_future):
@@ -262,7 +277,8 @@ def _lane_arrays(lanes: LaneMap, names: Sequence[str], dilations: Sequence[int],
 def build_scene(tracks: Tracks, lanes_or_map_query: LaneSource, *, num_hist: int, num_future: int,
                 crop: float = 100.0, dilations: Sequence[int] = (1, 2, 4),
                 lane_feature_names: Sequence[str], agent_types: Sequence[str],
-                limits: SceneLimits | None = None) -> ScenarioGraph:
+                limits: SceneLimits | None = None, keep_scored: bool = False,
+                scored_margin: float = 50.0) -> ScenarioGraph:
     """Build the scene graph of docs/schema.md.
 
     Args:
@@ -275,6 +291,8 @@ def build_scene(tracks: Tracks, lanes_or_map_query: LaneSource, *, num_hist: int
         dilations: the ``pre_d`` / ``suc_d`` hops to build.
         lane_feature_names / agent_types: attribute columns and the agent type vocabulary.
         limits: size caps (None: :class:`SceneLimits` defaults).
+        keep_scored: widen the crop to keep every scored agent (:func:`scored_crop`).
+        scored_margin: metres kept around the farthest scored agent with ``keep_scored``.
     Raises:
         ScenarioError: bad tracks or lanes, or no lane inside the crop box; ``LimitError`` (a
             ScenarioError) for a scene beyond a cap of ``limits``.
@@ -282,6 +300,8 @@ def build_scene(tracks: Tracks, lanes_or_map_query: LaneSource, *, num_hist: int
     src = tracks.source
     _check_tracks(tracks, num_hist, num_future)
     origin, rot, inv = scene_frame(tracks, num_hist)
+    if keep_scored:
+        crop = scored_crop(tracks, origin, inv, num_hist, crop, scored_margin)
     with np.errstate(over="ignore"):  # overflow to inf is detected right below
         agents = _agents(tracks, origin, inv, num_hist, num_future, crop, list(agent_types))
     if not (np.isfinite(agents["x"]).all() and np.isfinite(agents["y"]).all()):

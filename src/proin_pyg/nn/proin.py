@@ -8,10 +8,12 @@ from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 
 from proin_pyg.checks import lane_relation_mismatch
+from proin_pyg.worlds import num_scenes, scene_index, scored_agents
 
 from .encoders import AgentEncoder, MapEncoder
 from .heads import Decoder, DetachScores, detach_scores_mode, mode_softmax
 from .interaction import InteractionBlock, layer_factory, layer_path, repeat_targets
+from .joint import JointDecoder, WorldGraph, world_graph
 from .kernels import KERNELS, check_kernels, set_backend  # the one selection point of nn/
 from .laneconv import lane_relations, stack_relations
 
@@ -100,6 +102,11 @@ class ProIn(nn.Module):
             ``None`` (default) is the paper's :class:`~proin_pyg.nn.interaction.InteractionConv`.
             Stored in ``init_args`` as a class path (docs/extending.md). A layer class without a
             fused twin runs its own ``forward`` under every ``kernels``.
+        joint_worlds: the joint (multi-world) decoder: mode k of every agent of a scene is world k
+            (a mode-mode interaction among the mode-k nodes after M2A_m, one score per scene and
+            world pooled over the scored agents; :mod:`proin_pyg.nn.joint`). Off: the single-agent
+            decoder, unchanged.
+        world_layers: layers of that mode-mode interaction (with ``joint_worlds``).
     """
 
     def __init__(self, hist_steps: int = 20, future_steps: int = 30, num_modes: int = 6,
@@ -111,7 +118,8 @@ class ProIn(nn.Module):
                  zero_init_residual: bool = False, checkpoint_stages: Sequence[str] = (),
                  chunk_edges: int = 32768, kernels: str = "auto",
                  detach_scores: Union[DetachScores, bool] = "none",
-                 interaction_layer: Union[str, type, None] = None) -> None:
+                 interaction_layer: Union[str, type, None] = None,
+                 joint_worlds: bool = False, world_layers: int = 1) -> None:
         super().__init__()
         check_kernels(kernels)
         conv = layer_factory(interaction_layer)
@@ -124,7 +132,8 @@ class ProIn(nn.Module):
             use_m2a_m=use_m2a_m, num_heads=num_heads, return_attention=return_attention, type_dim=type_dim,
             zero_init_residual=zero_init_residual, checkpoint_stages=list(checkpoint_stages),
             chunk_edges=chunk_edges, kernels=kernels, detach_scores=detach_scores_mode(detach_scores),
-            interaction_layer=layer_path(interaction_layer))
+            interaction_layer=layer_path(interaction_layer), joint_worlds=bool(joint_worlds),
+            world_layers=int(world_layers))
         unknown = set(checkpoint_stages) - set(STAGES)
         if unknown:
             raise ValueError(f"unknown checkpoint_stages {sorted(unknown)}; choose from {STAGES}")
@@ -143,9 +152,11 @@ class ProIn(nn.Module):
         self.m2a_e = stage("m2a_e", m2a_layers) if use_m2a_e else None
         self.a2a = stage("a2a", a2a_layers) if use_a2a else None
         self.m2a_s = stage("m2a_s", m2a_layers) if use_m2a_s else None
+        self.joint_worlds = bool(joint_worlds)
+        decoder_args = (hidden, num_modes, future_steps, m2a_layers if use_m2a_m else 0,
+                        zero_init_residual, ckpt["m2a_m"], chunk_edges, detach_scores, conv)
         self.decoders = nn.ModuleList(
-            Decoder(hidden, num_modes, future_steps, m2a_layers if use_m2a_m else 0,
-                    zero_init_residual, ckpt["m2a_m"], chunk_edges, detach_scores, conv)
+            (JointDecoder(*decoder_args, world_layers=world_layers) if joint_worlds else Decoder(*decoder_args))
             for _ in range(num_heads))
         self.kernels = kernels
         set_backend(self, kernels)
@@ -212,10 +223,17 @@ class ProIn(nn.Module):
             l2m, copies = l2a, k
         l2m_index = repeat_targets(*l2m, copies)[0] if want_att else l2m[0]
         trajs, logits = [], []
+        world = {"world": self._world_graph(data)} if self.joint_worlds else {}
         for h, dec in enumerate(self.decoders):
-            traj, logit, w = dec(a, apos, m, *l2m, want_att, copies)
+            traj, logit, w = dec(a, apos, m, *l2m, want_att, copies, **world)
             record("m2a_m" if h == 0 else f"m2a_m.{h}", l2m_index, w)
             trajs.append(traj)
             logits.append(logit)
         traj_t, logit_t = torch.stack(trajs), torch.stack(logits)
         return ProInOutput(traj_t, logit_t, mode_softmax(logit_t), att if want_att else None)
+
+    def _world_graph(self, data: HeteroData) -> WorldGraph:
+        """The joint decoder's mode-mode edges (the agent->agent ones, per mode) and scenes."""
+        agent = data["agent"]
+        a2a = _edges(data, ("agent", "to", "agent"), agent.pos, agent.pos)
+        return world_graph(*a2a, scene_index(agent), scored_agents(agent), num_scenes(data), self.num_modes)
