@@ -180,3 +180,17 @@ def test_ensemble_configs_give_eight_heads_and_their_own_run_folder(dataset: str
     assert [w.output for w in writer] == [f"runs/{dataset}_ensemble/submission/proin_{dataset}_ensemble."
                                           + ("h5" if dataset == "av1" else "parquet")]
     assert {k: cli.model.model.init_args[k] for k in AV1} == (AV1 if dataset == "av1" else AV2)
+
+
+def test_multi_agent_overlay_gives_the_joint_decoder_world_loss_and_scored_scenes(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from proin_pyg.losses import WorldLoss
+    from proin_pyg.nn.joint import JointDecoder
+
+    cli = build(monkeypatch, tmp_path, "-c", str(CONF / "av2.yaml"), "-c", str(CONF / "av2_multi.yaml"))
+    assert cli.model.model.init_args["joint_worlds"] is True and cli.model.multi_agent is True
+    assert all(isinstance(d, JointDecoder) for d in cli.model.model.decoders)
+    assert isinstance(cli.model.loss, WorldLoss) and cli.model.loss.beta == 0.2
+    assert cli.datamodule.extra_dataset_kwargs == {"keep_scored": True, "scored_margin": 50.0}
+    assert {k: cli.model.model.init_args[k] for k in AV2} == AV2
+    assert cli.trainer.default_root_dir.endswith("runs/av2_multi")

@@ -112,6 +112,11 @@ def test_joint_network_gives_one_probability_per_world_and_scene() -> None:
     assert {k for k in net.state_dict() if ".w2w." in k} and net.init_args["joint_worlds"] is True
 
 
+def test_joint_decoder_refuses_the_self_ensemble() -> None:
+    with pytest.raises(ValueError, match="num_heads=1"):
+        ProIn(hidden=8, joint_worlds=True, num_heads=2)
+
+
 def _shift(values: list[list[float]], steps: int = 2) -> torch.Tensor:
     """traj [N, K, F, 2]: agent i, mode k at (values[i][k], 0) for every step."""
     v = torch.tensor(values)

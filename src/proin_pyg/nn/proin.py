@@ -105,7 +105,7 @@ class ProIn(nn.Module):
         joint_worlds: the joint (multi-world) decoder: mode k of every agent of a scene is world k
             (a mode-mode interaction among the mode-k nodes after M2A_m, one score per scene and
             world pooled over the scored agents; :mod:`proin_pyg.nn.joint`). Off: the single-agent
-            decoder, unchanged.
+            decoder, unchanged. Needs ``num_heads=1``.
         world_layers: layers of that mode-mode interaction (with ``joint_worlds``).
     """
 
@@ -153,6 +153,9 @@ class ProIn(nn.Module):
         self.a2a = stage("a2a", a2a_layers) if use_a2a else None
         self.m2a_s = stage("m2a_s", m2a_layers) if use_m2a_s else None
         self.joint_worlds = bool(joint_worlds)
+        if self.joint_worlds and num_heads > 1:  # the self-ensemble's k-means clusters per agent
+            raise ValueError("joint_worlds needs num_heads=1: the self-ensemble clusters each agent's "
+                             "modes on its own, which breaks the worlds shared by a scene's agents")
         decoder_args = (hidden, num_modes, future_steps, m2a_layers if use_m2a_m else 0,
                         zero_init_residual, ckpt["m2a_m"], chunk_edges, detach_scores, conv)
         self.decoders = nn.ModuleList(
