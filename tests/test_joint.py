@@ -55,7 +55,8 @@ def test_single_agent_network_is_bit_equal_to_the_one_before_the_joint_decoder(
     state = net.state_dict()
     assert hashlib.sha256("|".join(state).encode()).hexdigest() == keys
     assert _sha(*state.values()) == weights
-    batch = Batch.from_data_list([random_scene(n, lanes, dilations=dilations, seed=s) for n, lanes, s in scenes])
+    batch = Batch.from_data_list([random_scene(n, lanes, dilations=dilations, seed=s)
+                                  for n, lanes, s in scenes])
     with torch.no_grad():
         out = net(batch)
     assert hashlib.sha256(out.traj.numpy().tobytes() + out.logits.numpy().tobytes()).hexdigest() == outputs
@@ -75,7 +76,8 @@ def test_mode_k_interacts_only_with_mode_k_of_its_neighbours() -> None:
     k, hidden = 3, 8
     dec = JointDecoder(hidden, k, 4, 0)
     ei = torch.tensor([[0, 1, 2], [1, 2, 0]])
-    world = world_graph(ei, torch.randn(3, 2), torch.zeros(3, dtype=torch.long), torch.ones(3, dtype=torch.bool), 1, k)
+    one_scene, all_scored = torch.zeros(3, dtype=torch.long), torch.ones(3, dtype=torch.bool)
+    world = world_graph(ei, torch.randn(3, 2), one_scene, all_scored, 1, k)
     modes = torch.randn(3 * k, hidden, requires_grad=True)
     out, _ = dec.w2w(modes, modes, world.edge_index, world.edge_attr)
     for target in range(3 * k):
@@ -108,7 +110,8 @@ def test_joint_network_gives_one_probability_per_world_and_scene() -> None:
     assert torch.allclose(prob.sum(-1), torch.ones(9))
     assert not torch.allclose(prob[0], prob[5])
     # a scene's worlds do not depend on the other scenes of the batch
-    assert torch.allclose(alone.prob[0], prob[:5], atol=1e-6) and torch.allclose(alone.traj[0], both.traj[0, :5], atol=1e-5)
+    assert torch.allclose(alone.prob[0], prob[:5], atol=1e-6)
+    assert torch.allclose(alone.traj[0], both.traj[0, :5], atol=1e-5)
     assert {k for k in net.state_dict() if ".w2w." in k} and net.init_args["joint_worlds"] is True
 
 
@@ -189,8 +192,9 @@ def test_keep_scored_changes_the_processed_folder_only_when_on(tmp_path: Path, a
     folder = sorted((av2_root / "train").iterdir())[0]
     shutil.copytree(folder, tmp_path / "train" / folder.name)
     kw = dict(log=False, processed_root=tmp_path / "processed")
-    default = Path(Argoverse2Dataset(tmp_path, "train", **kw).processed_dir).name
-    off = Path(Argoverse2Dataset(tmp_path, "train", keep_scored=False, scored_margin=20.0, **kw).processed_dir).name
-    on = Path(Argoverse2Dataset(tmp_path, "train", keep_scored=True, **kw).processed_dir).name
-    on20 = Path(Argoverse2Dataset(tmp_path, "train", keep_scored=True, scored_margin=20.0, **kw).processed_dir).name
+    def folder(**options) -> str:
+        return Path(Argoverse2Dataset(tmp_path, "train", **kw, **options).processed_dir).name
+
+    default, off = folder(), folder(keep_scored=False, scored_margin=20.0)
+    on, on20 = folder(keep_scored=True), folder(keep_scored=True, scored_margin=20.0)
     assert default == off and len({default, on, on20}) == 3

@@ -58,7 +58,8 @@ def test_fit_then_test_with_the_multi_agent_overlay_writes_the_world_metrics(
 
     monkeypatch.chdir(tmp_path)
     configs = ["-c", str(REPO / "conf" / "av2.yaml"), "-c", str(REPO / "conf" / "av2_multi.yaml")]
-    data = ["--data.init_args.root", str(av2_root), "--data.init_args.processed_root", str(tmp_path / "processed"),
+    data = ["--data.init_args.root", str(av2_root),
+            "--data.init_args.processed_root", str(tmp_path / "processed"),
             "--data.init_args.num_workers", "0", "--data.init_args.process_workers", "0",
             "--data.init_args.batch_size", "4", "--trainer.enable_progress_bar", "false"]
     main(["fit", *configs, *data, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2",

@@ -259,8 +259,8 @@ class ProInModule(LightningModule):
         if self.supervise == "focal":
             supervised = supervised & agent.is_focal.unsqueeze(1)
         terms: dict[str, Tensor] = {}
-        worlds = ({"scene": scene_index(agent), "scored": scored_agents(agent), "num_scenes": num_scenes(clean)}
-                  if getattr(self.loss, "world_level", False) else {})
+        worlds = ({"scene": scene_index(agent), "scored": scored_agents(agent),
+                   "num_scenes": num_scenes(clean)} if getattr(self.loss, "world_level", False) else {})
         for h in range(out.traj.shape[0]):
             head_terms = self.loss(out.traj[h], out.prob[h], agent.y, supervised, stage=self.stage, **worlds)
             for name, value in head_terms.items():

@@ -159,7 +159,8 @@ class ProIn(nn.Module):
         decoder_args = (hidden, num_modes, future_steps, m2a_layers if use_m2a_m else 0,
                         zero_init_residual, ckpt["m2a_m"], chunk_edges, detach_scores, conv)
         self.decoders = nn.ModuleList(
-            (JointDecoder(*decoder_args, world_layers=world_layers) if joint_worlds else Decoder(*decoder_args))
+            (JointDecoder(*decoder_args, world_layers=world_layers) if joint_worlds
+             else Decoder(*decoder_args))
             for _ in range(num_heads))
         self.kernels = kernels
         set_backend(self, kernels)
