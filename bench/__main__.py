@@ -3,7 +3,7 @@
 Runs the data pipeline (bench/data.py) and the network (bench/model.py) on the real samples in
 ../shared/data (``PROIN_SHARED_DATA`` overrides) with 2 threads, and prints each figure beside
 the reference figure of issue 7 (LaneGCN, HiVT and QCNet on the same kind of machine) and the
-target, then AV1 and AV2 with each network backend side by side (``ProIn(kernels=...)``:
+target, then AV1 and AV2 with each network backend side by side (``Execution(kernels=...)``:
 reference, fused, auto; plus ``torch.compile`` of the reference). About 10 minutes on 2 cores.
 """
 from __future__ import annotations

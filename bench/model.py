@@ -5,7 +5,7 @@
 Scenes come from tests/graphs.random_scene sized like real scenes (AV1: 17 agents, 1,100 lane
 nodes; AV2: 40 agents, 500 lane nodes), or, with ``--real [DIR]``, the real AV1 sample CSVs under
 DIR/argoverse1 and AV2 train + val scenarios under DIR/argoverse2 (default ../shared/data), built
-by proin_pyg.data. Each preset runs once per ``--kernels`` backend (``ProIn(kernels=...)``). On
+by proin_pyg.data. Each preset runs once per ``--kernels`` backend (``Execution(kernels=...)``). On
 CPU each (preset, backend) trains in a fresh child process (its own peak RSS and allocator
 settings); inference runs in this one. ``--compile`` also times ``torch.compile`` (inductor) of the
 reference model for batch-1 inference: the compile itself and the compiled p50.
@@ -32,6 +32,7 @@ from torch_geometric.loader import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from graphs import random_scene  # noqa: E402
 
+from proin_pyg.execution import Execution  # noqa: E402
 from proin_pyg.files import atomic_write_with  # noqa: E402
 from proin_pyg.memory import keep_freed_memory, malloc_env  # noqa: E402
 from proin_pyg.nn import ProIn  # noqa: E402
@@ -43,6 +44,14 @@ AV2_NET = dict(hist_steps=50, future_steps=60, lane_attr_dim=34, dilations=[1, 2
                m2a_layers=2)
 AV2_SCENE = dict(num_agents=40, num_lanes=500, hist=50, fut=60, lane_attr_dim=34, dilations=(1, 2, 4, 8),
                  num_agent_types=10)
+
+
+def build(net: dict, kernels: str) -> ProIn:
+    """The preset's network (``net``: ProIn's arguments, plus ``checkpoint_stages``, an execution
+    option) run on ``kernels``."""
+    net = dict(net)
+    run = Execution(kernels=kernels, checkpoint_stages=net.pop("checkpoint_stages", []))
+    return run.apply(ProIn(**net))
 
 
 def lean_env(mmap_threshold_mb: int) -> dict[str, str]:
@@ -62,7 +71,7 @@ class Preset:
     malloc: str = ""  # "jemalloc" / "tcmalloc": preloaded in the child (proin_pyg.memory.malloc_env)
 
 
-RECOMPUTE = {**AV1_NET, "checkpoint_stages": list(STAGES)}
+RECOMPUTE = {**AV1_NET, "checkpoint_stages": list(STAGES)}  # checkpoint_stages: an Execution option
 PRESETS: dict[str, Preset] = {
     "AV1 full": Preset(AV1_NET, AV1_SCENE),
     "AV2 full": Preset(AV2_NET, AV2_SCENE),
@@ -268,7 +277,7 @@ def collect(threads: int = 2, iters: int = 5, batch_size: int = 32, real: str | 
         use_amp = amp or preset.amp
         for k in kernels:
             torch.manual_seed(0)
-            model = ProIn(**preset.net, kernels=k).to(dev)
+            model = build(preset.net, k).to(dev)
             torch.set_float32_matmul_precision(preset.matmul)
             if dev.type == "cpu":
                 train, train_best, rss = train_in_child(name, data, iters, threads, mallopt_mb, use_amp, k)
@@ -291,7 +300,7 @@ def child(args: argparse.Namespace) -> None:
     torch.manual_seed(0)
     torch.set_float32_matmul_precision(PRESETS[args.child].matmul)
     data = torch.load(args.scenes, weights_only=False)
-    model = ProIn(**PRESETS[args.child].net, kernels=args.kernels)
+    model = build(PRESETS[args.child].net, args.kernels)
     batch = next(iter(DataLoader(data, batch_size=len(data))))
     train, train_best = bench_train(model, batch, args.iters, args.amp)
     print(json.dumps(dict(train=train, train_best=train_best, rss=peak_rss_mb())))
@@ -317,7 +326,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--amp", action="store_true", help="bfloat16 autocast")
     ap.add_argument("--kernels", default="reference,fused,auto",
-                    help="comma-separated ProIn(kernels=...) backends to run side by side")
+                    help="comma-separated Execution(kernels=...) backends to run side by side")
     ap.add_argument("--compile", action="store_true",
                     help="also time torch.compile of the reference model (batch-1 inference)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)

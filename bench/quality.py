@@ -21,6 +21,7 @@ import lightning.pytorch as pl
 import torch
 import yaml
 
+from proin_pyg.execution import Execution
 from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.data import ScenarioDataModule
 from proin_pyg.data.generated import GeneratedDataModule
@@ -78,7 +79,7 @@ def network(cfg: dict[str, Any], args: argparse.Namespace, **switches: bool) -> 
     for item in args.model_arg:
         name, _, value = item.partition("=")
         init[name] = yaml.safe_load(value)
-    return ProIn(**init, **switches)
+    return Execution(**(cfg.get("execution") or {})).apply(ProIn(**init, **switches))
 
 
 def evaluate(module: ProInModule, dm: pl.LightningDataModule, epochs: int, args: argparse.Namespace

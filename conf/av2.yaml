@@ -32,6 +32,10 @@ trainer:
       init_args: {every_n_epochs: 5, num_scenes: 2}
     - class_path: proin_pyg.io.prediction_writer.SubmissionWriter
       init_args: {format: av2, output: runs/av2/submission/proin_av2.parquet}
+# how the network runs, not what it is (proin_pyg.execution.Execution; docs/performance.md)
+execution:
+  kernels: auto  # fused on CPU, reference (plain PyG layers) elsewhere
+  # memory-lean training (same results, ~10 % more compute): add -c conf/lean.yaml
 model:
   class_path: proin_pyg.module.ProInModule
   init_args:
@@ -48,8 +52,6 @@ model:
         num_heads: 1              # 8 for the self-ensemble: conf/av2_ensemble.yaml
         zero_init_residual: true  # each M2A/A2A stage starts as the identity (docs/choices.md)
         detach_scores: offsets    # score head on detached offsets, attached mode features (issue 26: docs/choices.md)
-        kernels: auto             # fused on CPU, reference (plain PyG layers) elsewhere (docs/performance.md)
-        # memory-lean training (same results, ~10 % more compute): add -c conf/lean.yaml
     lr_schedule: [[0, 0.001], [32, 0.0001], [34, 0.001], [80, 0.0001]]
     stage2_start_epoch: 34
     supervise: all

@@ -32,6 +32,10 @@ trainer:
       init_args: {filename: last, save_top_k: 1, dirpath: runs/demo/checkpoints}
     - class_path: proin_pyg.viz.PlotCallback
       init_args: {every_n_epochs: 1, num_scenes: 2}
+# how the network runs, not what it is (proin_pyg.execution.Execution; docs/performance.md)
+execution:
+  kernels: auto  # fused on CPU, reference (plain PyG layers) elsewhere
+  # memory-lean training (same results, ~10 % more compute): add -c conf/lean.yaml
 model:
   class_path: proin_pyg.module.ProInModule
   init_args:
@@ -43,7 +47,6 @@ model:
         hidden: 64
         zero_init_residual: true  # each M2A/A2A stage starts as the identity (docs/choices.md)
         detach_scores: offsets    # score head on detached offsets, attached mode features (issue 26: docs/choices.md)
-        kernels: auto             # fused on CPU, reference (plain PyG layers) elsewhere (docs/performance.md)
     # the paper's two stages, compressed: stage 1 on epochs 0-2, stage 2 on 3-7; with ~400 steps in
     # all (not the paper's ~500k) a higher learning rate, 3e-3, then 3e-4 for the last epoch
     lr_schedule: [[0, 0.003], [7, 0.0003]]

@@ -10,6 +10,7 @@ from torch import nn
 
 from extra_layers import MeanConv
 from graphs import random_scene
+from proin_pyg.execution import Execution
 from proin_pyg.nn import InteractionBlock, InteractionConv, LaneConv, LaneConvs, ProIn
 from proin_pyg.nn.kernels import (FUSED, FusedInteractionBlock, FusedInteractionConv, FusedLaneConv,
                                   FusedLaneConvs, backend_of, reference_class, register_fused,
@@ -49,7 +50,7 @@ class CountingConv(InteractionConv):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_a_layer_without_a_fused_twin_dropped_into_a_stage_runs_under_every_backend(backend: str):
     torch.manual_seed(0)
-    model = ProIn(hidden=16, kernels="auto")
+    model = ProIn(hidden=16)  # the default backend: auto
     model.a2a.layers[0] = MeanConv(16, 16, 16)  # a new MessagePassing layer
     model.m2a_s.layers[0] = CountingConv(16, 16, 16)  # a reference subclass
     model.set_kernels(backend)
@@ -92,12 +93,12 @@ def test_auto_runs_the_reference_forward_where_the_input_is_not_on_a_cpu(
 
 def test_set_backend_swaps_classes_and_keeps_every_parameter():
     torch.manual_seed(0)
-    model = ProIn(hidden=16, kernels="reference")
+    model = Execution(kernels="reference").apply(ProIn(hidden=16))
     params = dict(model.named_parameters())
     state = {k: v.clone() for k, v in model.state_dict().items()}
     for backend in ("fused", "auto", "reference", "auto"):
         model.set_kernels(backend)
-        assert model.kernels == model.init_args["kernels"] == backend
+        assert model.kernels == backend and "kernels" not in model.init_args
         assert dict(model.named_parameters()).keys() == params.keys()
         assert all(p is params[n] for n, p in model.named_parameters())  # the same tensors
         assert all(torch.equal(v, state[k]) for k, v in model.state_dict().items())
@@ -119,7 +120,7 @@ def test_a_registered_twin_is_swapped_in_and_out():
 
     register_fused(FastMeanConv)
     try:
-        model = ProIn(hidden=16, interaction_layer=MeanConv, kernels="fused")
+        model = Execution(kernels="fused").apply(ProIn(hidden=16, interaction_layer=MeanConv))
         assert all(type(layer) is FastMeanConv for block in _blocks(model).values()
                    for layer in block.layers)
         assert all(type(block) is InteractionBlock for block in _blocks(model).values())
@@ -138,8 +139,9 @@ def test_a_custom_interaction_layer_in_every_stage_trains(backend: str):
     """One file (tests/extra_layers.py) plus one argument: every stage's G is the new layer; the
     rest of the network is as before, under every backend."""
     torch.manual_seed(0)
-    model = ProIn(hidden=16, num_heads=2, interaction_layer="extra_layers.MeanConv", kernels=backend)
-    default = ProIn(hidden=16, num_heads=2, kernels=backend)
+    run = Execution(kernels=backend)
+    model = run.apply(ProIn(hidden=16, num_heads=2, interaction_layer="extra_layers.MeanConv"))
+    default = run.apply(ProIn(hidden=16, num_heads=2))
     for blocks in (_blocks(model), {"m2a_m.1": model.decoders[1].m2a_m}):
         for name, block in blocks.items():
             assert type(block) is InteractionBlock, name

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from proin_pyg.checkpoint_files import CheckpointError
+from proin_pyg.execution import Execution
 from proin_pyg.cli import main
 from proin_pyg.module import ProInModule
 
@@ -87,6 +88,8 @@ def test_modules_that_are_not_registered_networks_are_refused(cli_ckpt: Path, tm
 
 @pytest.mark.parametrize("arg, value, problem", [
     ("unknown_arg", 1, "not an argument of ProIn"),
+    ("checkpoint", True, "not an argument of ProIn"),  # an execution-like name outside the mapping
+    ("kernels", {"class_path": "proin_pyg.cli.main"}, "names a class"),  # mapped, still checked
     ("hidden", {"class_path": "proin_pyg.files.atomic_write_text", "init_args": {}}, "names a class"),
     ("dilations", [1, {"_class_path": "proin_pyg.cli.main"}], "names a class"),
     ("hidden", torch.tensor(16), "not a plain value"),
@@ -217,8 +220,8 @@ def test_the_network_shape_comes_from_the_checkpoint_with_a_notice(
     assert len(notes) == 1 and "64" in notes[0] and "16" in notes[0]
     # a runtime choice of the config is kept (same weights, another implementation)
     run("test", generated_root, tmp_path, monkeypatch, "--ckpt_path", str(cli_ckpt),
-        "--model.init_args.model.init_args.kernels", "reference")
-    assert caught["model"].model.init_args["kernels"] == "reference"
+        "--execution.kernels", "reference")
+    assert caught["model"].model.kernels == "reference"
 
 
 @pytest.mark.parametrize("option", ["--model.init_args.model.init_args.hidden", "--model.model.hidden"])
@@ -285,7 +288,7 @@ def test_resuming_a_network_of_another_size_is_one_line_saying_what_to_do() -> N
         ProInModule(ProIn(hidden=8)).on_load_checkpoint(checkpoint)
     message = str(err.value)
     assert "\n" not in message and "hidden: this run 8, checkpoint 16" in message and "size mismatch" not in message
-    ProInModule(ProIn(hidden=16, kernels="reference")).on_load_checkpoint(checkpoint)  # runtime choice: fine
+    ProInModule(Execution(kernels="reference").apply(ProIn(hidden=16))).on_load_checkpoint(checkpoint)  # fine
 
 
 # ---- item 12 / 13: where outputs go, and saying so -----------------------------------------------

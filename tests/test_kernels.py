@@ -1,4 +1,4 @@
-"""The two implementations of the network's layers (``ProIn(kernels=...)``): the reference PyG
+"""The two implementations of the network's layers (``Execution(kernels=...)``): the reference PyG
 layers and the fused kernels agree in outputs and gradients, hold the same parameters, and a
 scene's forecast never depends on the other scenes of its batch. Runs on every available device."""
 from __future__ import annotations
@@ -11,6 +11,7 @@ from torch_geometric.data import HeteroData
 from torch_geometric.loader import DataLoader
 
 from graphs import needs_cpu_bf16_lstm, random_scene
+from proin_pyg.execution import Execution
 from proin_pyg.nn import InteractionBlock, InteractionConv, LaneConv, ProIn
 from proin_pyg.nn.interaction import repeat_targets
 from proin_pyg.nn.kernels import (FusedInteractionBlock, FusedInteractionConv, FusedLaneConv,
@@ -27,9 +28,10 @@ AV2_NET = dict(hist_steps=50, future_steps=60, lane_attr_dim=34, dilations=[1, 2
 
 
 
-def _model(kernels: str, device: str, **kw) -> ProIn:
+def _model(kernels: str, device: str, checkpoint_stages: tuple[str, ...] = (), **kw) -> ProIn:
     torch.manual_seed(0)
-    return ProIn(**{**dict(hidden=32), **kw}, kernels=kernels).to(device)
+    run = Execution(kernels=kernels, checkpoint_stages=list(checkpoint_stages))
+    return run.apply(ProIn(**{**dict(hidden=32), **kw})).to(device)
 
 
 def _run(model: ProIn, data: HeteroData) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
@@ -108,13 +110,13 @@ def test_reference_and_fused_agree_with_materialised_mode_edges_and_checkpointin
 
 def test_state_dict_is_shared_between_backends():
     data = random_scene(5, 50)
-    ref = ProIn(hidden=16, kernels="reference").eval()
-    fused = ProIn(hidden=16, kernels="fused").eval()
+    ref = Execution(kernels="reference").apply(ProIn(hidden=16)).eval()
+    fused = Execution(kernels="fused").apply(ProIn(hidden=16)).eval()
     assert list(ref.state_dict()) == list(fused.state_dict())
     fused.load_state_dict(ref.state_dict())  # strict: same keys, same shapes
     with torch.no_grad():
         torch.testing.assert_close(fused(data).traj, ref(data).traj, rtol=1e-4, atol=1e-4)
-    assert fused.init_args["kernels"] == "fused"
+    assert fused.kernels == "fused" and "kernels" not in fused.init_args  # how it runs, not what it is
     twins = (FusedInteractionConv, FusedInteractionBlock, FusedLaneConv, FusedLaneConvs)
     assert not any(isinstance(m, twins) for m in ref.modules())
     classes = [type(m) for m in fused.modules()]
@@ -128,7 +130,7 @@ def test_state_dict_is_shared_between_backends():
     assert not any(isinstance(m, twins) or "backend" in vars(m) for m in ref.modules())
     assert list(ref.state_dict()) == list(fused.state_dict())
     with pytest.raises(ValueError, match="kernels"):
-        ProIn(kernels="fast")
+        Execution(kernels="fast")
 
 
 def test_old_checkpoint_with_phi3_bias_loads():
@@ -169,12 +171,12 @@ def test_reference_forward_goes_through_propagate(monkeypatch: pytest.MonkeyPatc
 
         monkeypatch.setattr(cls, "propagate", spy)
     data = random_scene(4, 40)
-    model = ProIn(hidden=16, kernels="reference")
+    model = Execution(kernels="reference").apply(ProIn(hidden=16))
     model(data)
     layers = sum(isinstance(m, InteractionConv) for m in model.modules())
     assert calls.count("InteractionConv") == layers and calls.count("LaneConv") == 3
     calls.clear()
-    ProIn(hidden=16, kernels="fused")(data)
+    Execution(kernels="fused").apply(ProIn(hidden=16))(data)
     assert calls == []
 
 
@@ -315,7 +317,7 @@ def test_parameter_edits_in_place_are_seen_by_both_backends():
 def test_torch_compile_of_the_reference_model_runs_inference():
     data = random_scene(3, 30)
     del data["lane", "to", "mode"], data["mode"]
-    model = ProIn(hidden=16, kernels="reference", laneconv_layers=1).eval()
+    model = Execution(kernels="reference").apply(ProIn(hidden=16, laneconv_layers=1)).eval()
     # aot_eager: dynamo's graph capture and AOT autograd without inductor's C++ build (seconds,
     # not a minute); `python -m bench` measures the inductor compile
     compiled = torch.compile(model, dynamic=True, backend="aot_eager")
@@ -406,7 +408,7 @@ def test_edge_chunks_cover_every_edge_once():
 
 def test_cli_fit_and_test_with_reference_kernels(generated_root: Path, tmp_path: Path,
                                                  monkeypatch: pytest.MonkeyPatch):
-    """``kernels: reference`` from YAML trains and tests end to end."""
+    """``execution.kernels: reference`` from the command line trains and tests end to end."""
     import json
 
     from proin_pyg.cli import main
@@ -417,7 +419,7 @@ def test_cli_fit_and_test_with_reference_kernels(generated_root: Path, tmp_path:
           "--data.init_args.num_scenes", "40", "--data.init_args.seed", "3",
           "--data.init_args.batch_size", "4", "--data.init_args.num_workers", "0",
           "--model.init_args.model.init_args.hidden", "16",
-          "--model.init_args.model.init_args.kernels", "reference",
+          "--execution.kernels", "reference",
           "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2",
           "--trainer.limit_val_batches", "1", "--trainer.enable_progress_bar", "false"])
     run = tmp_path / "runs" / "demo"

@@ -84,8 +84,14 @@ def test_lean_overlay_recomputes_every_stage_of_a_dataset_config() -> None:
                    run=False, auto_configure_optimizers=False,
                    args=["-c", str(REPO / "conf" / "av1.yaml"), "-c", str(REPO / "conf" / "lean.yaml"),
                          "--trainer.logger", "false", "--trainer.callbacks", "[]"])
+    assert cli.execution.checkpoint_stages == list(STAGES) and cli.execution.chunk_edges == 32768
+    assert cli.execution.kernels == "auto" and cli.execution.keep_freed_memory is True
+    blocks = cli.model.model.stage_blocks()
+    assert set(blocks) == set(STAGES)
+    assert all(layer.checkpoint and layer.chunk_edges == 32768
+               for stage in blocks.values() for block in stage for layer in block.layers)
     args = cli.model.model.init_args
-    assert args["checkpoint_stages"] == list(STAGES)
+    assert "checkpoint_stages" not in args  # how the network runs is not in its init_args
     assert args["hist_steps"] == 20 and args["zero_init_residual"] is True  # the rest of av1.yaml
 
 

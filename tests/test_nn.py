@@ -9,6 +9,7 @@ from torch_geometric.loader import DataLoader
 from torch_geometric.utils import scatter
 
 from graphs import random_scene
+from proin_pyg.execution import Execution
 from proin_pyg.nn import InteractionConv, LaneConv, ProIn, ProInOutput
 from proin_pyg.nn.kernels import set_backend
 from proin_pyg.nn.laneconv import lane_relations, stack_relations
@@ -16,11 +17,12 @@ from proin_pyg.nn.laneconv import lane_relations, stack_relations
 HID = 32
 
 
-def small_model(**kw) -> ProIn:
+def small_model(kernels: str = "auto", checkpoint_stages: tuple[str, ...] = (), **kw) -> ProIn:
     torch.manual_seed(0)
     args = dict(hist_steps=20, future_steps=30, num_modes=6, hidden=HID, lane_attr_dim=4)
     args.update(kw)
-    return ProIn(**args).eval()
+    run = Execution(kernels=kernels, checkpoint_stages=list(checkpoint_stages))
+    return run.apply(ProIn(**args)).eval()
 
 
 def scene(seed: int = 0, n: int = 6, lanes: int = 60, **kw) -> HeteroData:
@@ -400,4 +402,4 @@ def test_checkpointed_stages_give_the_same_gradients(kernels):
             assert torch.equal(ei0, ei1) and w0.size(0) > 16
             torch.testing.assert_close(w1, w0)
     with pytest.raises(ValueError, match="m2a_x"):
-        ProIn(checkpoint_stages=["m2a_x"])
+        Execution(checkpoint_stages=["m2a_x"])

@@ -14,6 +14,7 @@ import importlib
 import inspect
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from proin_pyg.cli_checkpoint import (NETWORK, apply_checkpoint_network, move_outputs, pop_option,
                                       resolve_ckpt_path, typed_options)
+from proin_pyg.execution import EXECUTION, Execution, ExecutionOptionWarning, migrate_argv
 from proin_pyg.network_fit import DATA_FIXED_ARGS, network_mismatches
 
 
@@ -85,7 +87,7 @@ class ProInCLI(LightningCLI):
         if isinstance(args, (dict, Namespace)):
             self._typed: set[str] = set()
             return super().parse_arguments(parser, args)
-        argv = list(sys.argv[1:] if args is None else args)
+        argv = migrate_argv(list(sys.argv[1:] if args is None else args))
         self._typed = typed_options(argv)
         # a typed --trainer.default_root_dir moves every output the configs put under theirs
         root, argv = pop_option(argv, "trainer.default_root_dir")
@@ -113,10 +115,11 @@ class ProInCLI(LightningCLI):
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         parser.add_argument("--test_after_fit", action=ActionYesNo, nargs="?", default=False,
                             help="after fit, test the best checkpoint (writes test_metrics.json)")
-        parser.add_argument("--keep_freed_memory", action=ActionYesNo, nargs="?", default=False,
-                            help="CPU jobs: let glibc's malloc reuse freed blocks (faster, more memory) and "
-                                 "tip where jemalloc/tcmalloc would do better (conf/lean.yaml sets it; "
-                                 "ignored on GPUs)")
+        # how the network and the process run (proin_pyg.execution; conf/lean.yaml is an overlay)
+        parser.add_class_arguments(Execution, EXECUTION, instantiate=False,
+                                   help="how the network runs: backend, activation checkpointing, allocator")
+        parser.add_argument("--keep_freed_memory", action=ActionYesNo, nargs="?", default=None,
+                            help="deprecated: execution.keep_freed_memory")
         for key in DATA_FIXED_ARGS:
             rule = functools.partial(network_arg_from_data, key)
             rule.__name__ = f"{key} of the data module"  # type: ignore[attr-defined]  # --help shows it
@@ -125,12 +128,10 @@ class ProInCLI(LightningCLI):
 
     def instantiate_classes(self) -> None:
         super().instantiate_classes()
-        hand_worker_hooks(self.datamodule)
         config = self.config[self.subcommand] if self.subcommand else self.config
-        if config.get("keep_freed_memory"):
-            from proin_pyg.memory import tune_cpu_allocator
-
-            tune_cpu_allocator(self.trainer.strategy.root_device)
+        self.execution = execution_of(config)
+        self.execution.apply(self.model)
+        self.execution.apply_run(self.trainer, self.datamodule)
 
     def after_fit(self) -> None:
         if self.config[self.subcommand].get("test_after_fit"):
@@ -150,15 +151,22 @@ class ProInCLI(LightningCLI):
             print(f"\n{subcommand}: outputs\n" + "\n".join(f"  {line}" for line in lines))
 
 
-def hand_worker_hooks(datamodule: Any) -> None:
-    """Hand the data module the loader-worker hooks of how this process runs: the trim of the
-    free heap a forked worker inherits (:func:`proin_pyg.memory.release_free_heap`). Data modules
-    without ``add_worker_hook`` are left alone."""
-    add = getattr(datamodule, "add_worker_hook", None)
-    if callable(add):
-        from proin_pyg.memory import release_free_heap
+def execution_of(config: Namespace) -> Execution:
+    """The parsed ``execution`` section as :class:`~proin_pyg.execution.Execution`; the former
+    top-level ``keep_freed_memory`` (a DeprecationWarning) fills in its field."""
+    section = config.get(EXECUTION)
+    fields = dict(vars(section)) if isinstance(section, Namespace) else dict(section or {})
+    if config.get("keep_freed_memory") is not None:
+        warnings.warn("keep_freed_memory is an execution option now: set execution.keep_freed_memory",
+                      ExecutionOptionWarning, stacklevel=2)
+        fields["keep_freed_memory"] = bool(config.get("keep_freed_memory"))
+    return Execution(**fields)
 
-        add(release_free_heap)
+
+def hand_worker_hooks(datamodule: Any) -> None:
+    """Hand the data module the loader-worker hooks of the default execution (the trim of the
+    free heap a forked worker inherits): ``Execution().apply_run(datamodule=datamodule)``."""
+    Execution().apply_run(datamodule=datamodule)
 
 
 def output_lines(trainer: Any, module: Any, subcommand: str) -> list[str]:

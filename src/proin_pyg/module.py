@@ -22,6 +22,7 @@ from torchmetrics import MetricCollection
 from proin_pyg import report
 from proin_pyg.checkpoint_files import CheckpointError, read_checkpoint, weights_mismatch
 from proin_pyg.ensemble import FEATURES, ensemble_heads
+from proin_pyg.execution import network_execution
 from proin_pyg.finite_inputs import non_finite_inputs, sanitize_inputs
 # the forecast helpers lived here: re-exported for ``from proin_pyg.module import ...``
 from proin_pyg.forecasts import (constant_velocity_fallback, focal_forecasts, focal_predictions,  # noqa: F401
@@ -153,7 +154,10 @@ class ProInModule(LightningModule):
         The file is read with ``torch.load(weights_only=True)`` (:mod:`proin_pyg.checkpoint_files`). The
         network is built only if its class is registered (:mod:`proin_pyg.registry`) and its
         arguments are plain values its signature names; the module's hyper-parameters are taken
-        the same way, except paths (:data:`PATH_HPARAMS`: a checkpoint chooses no folder).
+        the same way, except paths (:data:`PATH_HPARAMS`: a checkpoint chooses no folder). The
+        network runs on the default :class:`~proin_pyg.execution.Execution` (a checkpoint written
+        before it existed: on the options its network arguments held; ``Execution(...).apply``
+        changes them).
 
         Raises:
             CheckpointError: naming ``path``: refused (objects beyond tensors and plain values, a
@@ -170,7 +174,9 @@ class ProInModule(LightningModule):
         if problem:
             raise CheckpointError(f"{path}: refused: {problem}")
         try:
-            module = cls(network_cls(**init_args), **hparams)
+            network = network_execution(network_cls, ckpt["proin_network"].get("init_args", {})).apply(
+                network_cls(**init_args))
+            module = cls(network, **hparams)
         except (TypeError, ValueError) as err:
             raise CheckpointError(f"{path}: cannot build the network {ckpt['proin_network']['class_path']} "
                                   f"or its module from the checkpoint's arguments: {err}") from err

@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import inspect
 import os
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import Any
 
 import torch
 
 from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.checkpoint_files import CheckpointError
+from proin_pyg.execution import split_network_args
 from proin_pyg.nn.proin import ProIn
 
 #: class path -> network class that a checkpoint may build
@@ -59,8 +60,7 @@ def register_network(cls: type[torch.nn.Module], *aliases: str, runtime: tuple[s
     RUNTIME_ARGS[cls] = frozenset(runtime)
 
 
-register_network(ProIn, "proin_pyg.nn.ProIn",
-                 runtime=("kernels", "checkpoint_stages", "chunk_edges", "return_attention"))
+register_network(ProIn, "proin_pyg.nn.ProIn", runtime=("return_attention",))
 register_network(ConstantVelocity)
 
 
@@ -92,6 +92,12 @@ def network_class(spec: Any, path: str | os.PathLike[str]) -> tuple[type[torch.n
 
     Args:
         spec: ``{'class_path': str, 'init_args': {name: plain value}}`` as read from ``path``.
+
+    Returns:
+        the class and its arguments, without the former network arguments that are execution
+        options now (:data:`proin_pyg.execution.DEPRECATED_NETWORK_ARGS`, read with a
+        DeprecationWarning; :func:`proin_pyg.execution.network_execution` gives them): those, and
+        no other name outside the class's signature, are accepted.
     Raises:
         CheckpointError: naming ``path`` and the entry (one line): not a dict, a class outside
             :data:`NETWORKS`, an argument the class does not take, or a value that is not plain.
@@ -108,17 +114,21 @@ def network_class(spec: Any, path: str | os.PathLike[str]) -> tuple[type[torch.n
     if not isinstance(init_args, Mapping):
         raise CheckpointError(f"{path}: malformed 'proin_network' entry: 'init_args' is a "
                               f"{type(init_args).__name__}, not a dict")
-    problem = init_args_problem(cls, init_args, "proin_network.init_args")
+    init_args, moved = split_network_args(cls, init_args, f"{path}: proin_network.init_args")
+    problem = init_args_problem(cls, {**init_args, **moved}, "proin_network.init_args", allowed=moved)
     if problem:
         raise CheckpointError(f"{path}: refused: {problem}")
-    return cls, dict(init_args)
+    return cls, init_args
 
 
-def init_args_problem(cls: type, init_args: Mapping[str, Any], where: str) -> str | None:
-    """Why ``init_args`` cannot be passed to ``cls``: a name its signature lacks, or a value
-    that is not plain (:func:`plain_value_problem`); None if they can."""
+def init_args_problem(cls: type, init_args: Mapping[str, Any], where: str,
+                      allowed: Collection[str] = ()) -> str | None:
+    """Why ``init_args`` cannot be passed to ``cls``: a name its signature lacks (but those of
+    ``allowed``: the explicit deprecation mapping), or a value that is not plain
+    (:func:`plain_value_problem`); None if they can."""
     params = inspect.signature(cls).parameters
     named = {n for n, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    named |= set(allowed)
     for key, value in init_args.items():
         if not isinstance(key, str) or key not in named:
             return f"{where}.{str(key)[:80]} is not an argument of {cls.__name__}"

@@ -70,22 +70,18 @@ class MapEncoder(nn.Module):
         agent_channels: agent feature size.
         num_layers: LaneConv layers (3).
         fusion_layers: interaction layers for the agent->lane fusion (1).
-        checkpoint: recompute the fusion's per-edge activations in the backward pass.
-        chunk_edges: edges per checkpointed range.
         conv: the fusion's layer factory (:class:`InteractionBlock`; ``None``: InteractionConv).
     """
 
     def __init__(self, hidden: int = 128, lane_attr_dim: int = 4, num_relations: int = 8,
                  agent_channels: int = 128, num_layers: int = 3, fusion_layers: int = 1,
-                 checkpoint: bool = False, chunk_edges: int = 32768,
                  conv: Union[str, Callable[..., nn.Module], None] = None) -> None:
         super().__init__()
         self.lane_attr_dim = lane_attr_dim
         self.centre = MLP(2, hidden, hidden)
         self.shape = MLP(2, hidden, hidden)
         self.attr = MLP(lane_attr_dim, hidden, hidden) if lane_attr_dim > 0 else None
-        self.fusion = (InteractionBlock(fusion_layers, agent_channels, hidden, hidden,
-                                        checkpoint=checkpoint, chunk_edges=chunk_edges, conv=conv)
+        self.fusion = (InteractionBlock(fusion_layers, agent_channels, hidden, hidden, conv=conv)
                        if fusion_layers > 0 else None)
         self.convs = LaneConvs(num_layers, hidden, num_relations)
 

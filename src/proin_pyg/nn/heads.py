@@ -84,21 +84,17 @@ class Decoder(nn.Module):
         future_steps: F.
         m2a_layers: interaction layers of M2A_m; 0 disables it.
         zero_init: start M2A_m's residual branches at zero.
-        checkpoint: recompute M2A_m's per-edge activations in the backward pass.
-        chunk_edges: edges per checkpointed range.
         detach_scores: which score-head inputs pass no gradient back (:data:`DetachScores`).
         conv: M2A_m's layer factory (:class:`InteractionBlock`; ``None``: InteractionConv).
     """
 
     def __init__(self, hidden: int, num_modes: int, future_steps: int, m2a_layers: int,
-                 zero_init: bool = False, checkpoint: bool = False,
-                 chunk_edges: int = 32768, detach_scores: Union[DetachScores, bool] = "none",
+                 zero_init: bool = False, detach_scores: Union[DetachScores, bool] = "none",
                  conv: Union[str, Callable[..., nn.Module], None] = None) -> None:
         super().__init__()
         self.detach_scores = detach_scores_mode(detach_scores)
         self.branches = ModeBranches(hidden, num_modes)
-        self.m2a_m = (InteractionBlock(m2a_layers, hidden, hidden, hidden, zero_init=zero_init,
-                                       checkpoint=checkpoint, chunk_edges=chunk_edges, conv=conv)
+        self.m2a_m = (InteractionBlock(m2a_layers, hidden, hidden, hidden, zero_init=zero_init, conv=conv)
                       if m2a_layers > 0 else None)
         self.traj = TrajectoryHead(hidden, num_modes, future_steps)
         self.score = ScoreHead(hidden, future_steps)

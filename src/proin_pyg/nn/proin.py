@@ -1,6 +1,7 @@
 """The ProIn network: encoders, progressive interaction (M2A_e, A2A, M2A_s, M2A_m), decoders."""
 from __future__ import annotations
 
+import inspect
 from typing import Any, NamedTuple, Optional, Sequence, Union
 
 import torch
@@ -36,6 +37,23 @@ class ProInOutput(NamedTuple):
     logits: Tensor
     prob: Tensor
     attention: Optional[AttentionDict] = None
+
+
+def bound_init_args(init: Any, values: dict[str, Any]) -> dict[str, Any]:
+    """The arguments of the constructor ``init`` as bound in its frame (``values`` = its
+    ``locals()``), one per parameter of its signature, as plain values for a checkpoint: sequences
+    as lists, ``detach_scores`` as its mode, ``interaction_layer`` as a class path."""
+    out: dict[str, Any] = {}
+    for name in list(inspect.signature(init).parameters)[1:]:  # [0] is self
+        value = values[name]
+        if name == "detach_scores":
+            value = detach_scores_mode(value)
+        elif name == "interaction_layer":
+            value = layer_path(value)
+        elif isinstance(value, tuple):
+            value = list(value)
+        out[name] = value
+    return out
 
 
 def _edges(data: HeteroData, key: tuple[str, str, str], src_pos: Tensor, dst_pos: Tensor
@@ -83,13 +101,6 @@ class ProIn(nn.Module):
         zero_init_residual: start the residual branch of every layer of M2A_e, A2A, M2A_s and
             M2A_m at zero (see :class:`~proin_pyg.nn.interaction.InteractionConv`), so each stage
             begins as the identity (not in the paper; docs/choices.md).
-        checkpoint_stages: interaction stages (``a2l``, ``m2a_e``, ``a2a``, ``m2a_s``, ``m2a_m``)
-            whose per-edge activations are recomputed in the backward pass instead of kept
-            (activation checkpointing; same values and gradients, less memory, more compute).
-        chunk_edges: edges per checkpointed range of those stages (smaller: less memory).
-        kernels: implementation of the layers, ``"auto"`` (fused on CPU, reference elsewhere),
-            ``"reference"`` (the plain PyG layers) or ``"fused"``; same parameters and results
-            (:mod:`proin_pyg.nn.kernels`, docs/performance.md).
         detach_scores: which inputs of the score head pass eq:cls's gradients back: ``none`` (the
             default: to the trajectory heads and the trunk), ``offsets`` (the trajectory offsets
             detached, the mode features attached: LaneGCN's reading) or ``all`` (only the score MLP
@@ -100,6 +111,11 @@ class ProIn(nn.Module):
             ``None`` (default) is the paper's :class:`~proin_pyg.nn.interaction.InteractionConv`.
             Stored in ``init_args`` as a class path (docs/extending.md). A layer class without a
             fused twin runs its own ``forward`` under every ``kernels``.
+
+    How the network runs (the layer backend, activation checkpointing) is no constructor argument:
+    it is built on the default backend (``auto``) and :class:`proin_pyg.execution.Execution`
+    ``.apply(network)`` changes it afterwards (docs/performance.md). :attr:`init_args` holds the
+    constructor's arguments as bound (from the signature), for checkpoints.
     """
 
     def __init__(self, hist_steps: int = 20, future_steps: int = 30, num_modes: int = 6,
@@ -108,54 +124,46 @@ class ProIn(nn.Module):
                  a2m_layers: int = 1, laneconv_layers: int = 3, use_m2a_e: bool = True,
                  use_a2a: bool = True, use_m2a_s: bool = True, use_m2a_m: bool = True,
                  num_heads: int = 1, return_attention: bool = False, type_dim: int = 16,
-                 zero_init_residual: bool = False, checkpoint_stages: Sequence[str] = (),
-                 chunk_edges: int = 32768, kernels: str = "auto",
+                 zero_init_residual: bool = False,
                  detach_scores: Union[DetachScores, bool] = "none",
                  interaction_layer: Union[str, type, None] = None) -> None:
         super().__init__()
-        check_kernels(kernels)
         conv = layer_factory(interaction_layer)
         #: the constructor arguments, stored in checkpoints so a network can be rebuilt from one
-        self.init_args: dict[str, Any] = dict(
-            hist_steps=hist_steps, future_steps=future_steps, num_modes=num_modes, hidden=hidden,
-            lane_attr_dim=lane_attr_dim, num_agent_types=num_agent_types, dilations=list(dilations),
-            m2a_layers=m2a_layers, a2a_layers=a2a_layers, a2m_layers=a2m_layers,
-            laneconv_layers=laneconv_layers, use_m2a_e=use_m2a_e, use_a2a=use_a2a, use_m2a_s=use_m2a_s,
-            use_m2a_m=use_m2a_m, num_heads=num_heads, return_attention=return_attention, type_dim=type_dim,
-            zero_init_residual=zero_init_residual, checkpoint_stages=list(checkpoint_stages),
-            chunk_edges=chunk_edges, kernels=kernels, detach_scores=detach_scores_mode(detach_scores),
-            interaction_layer=layer_path(interaction_layer))
-        unknown = set(checkpoint_stages) - set(STAGES)
-        if unknown:
-            raise ValueError(f"unknown checkpoint_stages {sorted(unknown)}; choose from {STAGES}")
-        ckpt = {name: name in checkpoint_stages for name in STAGES}
+        self.init_args: dict[str, Any] = bound_init_args(ProIn.__init__, locals())
         self.num_modes, self.future_steps, self.num_heads = num_modes, future_steps, num_heads
         self.num_agent_types = num_agent_types
         self.return_attention = return_attention
         self.relations = lane_relations(list(dilations))
         self.agent_encoder = AgentEncoder(hist_steps, hidden, num_agent_types, type_dim)
         self.map_encoder = MapEncoder(hidden, lane_attr_dim, len(self.relations), hidden,
-                                      laneconv_layers, a2m_layers, ckpt["a2l"], chunk_edges, conv)
+                                      laneconv_layers, a2m_layers, conv)
 
-        def stage(name: str, layers: int) -> InteractionBlock:
-            return InteractionBlock(layers, hidden, hidden, hidden, zero_init=zero_init_residual,
-                                    checkpoint=ckpt[name], chunk_edges=chunk_edges, conv=conv)
-        self.m2a_e = stage("m2a_e", m2a_layers) if use_m2a_e else None
-        self.a2a = stage("a2a", a2a_layers) if use_a2a else None
-        self.m2a_s = stage("m2a_s", m2a_layers) if use_m2a_s else None
+        def stage(layers: int) -> InteractionBlock:
+            return InteractionBlock(layers, hidden, hidden, hidden, zero_init=zero_init_residual, conv=conv)
+        self.m2a_e = stage(m2a_layers) if use_m2a_e else None
+        self.a2a = stage(a2a_layers) if use_a2a else None
+        self.m2a_s = stage(m2a_layers) if use_m2a_s else None
         self.decoders = nn.ModuleList(
             Decoder(hidden, num_modes, future_steps, m2a_layers if use_m2a_m else 0,
-                    zero_init_residual, ckpt["m2a_m"], chunk_edges, detach_scores, conv)
+                    zero_init_residual, detach_scores, conv)
             for _ in range(num_heads))
-        self.kernels = kernels
-        set_backend(self, kernels)
+        #: the layer backend (set by :meth:`set_kernels` / ``Execution.apply``)
+        self.kernels = "auto"
+        set_backend(self, self.kernels)
+
+    def stage_blocks(self) -> dict[str, list[nn.Module]]:
+        """Interaction stage name (:data:`STAGES`) -> its blocks (absent or disabled: none), for
+        ``Execution.apply`` (which stages are checkpointed)."""
+        blocks = {"a2l": [self.map_encoder.fusion], "m2a_e": [self.m2a_e], "a2a": [self.a2a],
+                  "m2a_s": [self.m2a_s], "m2a_m": [dec.m2a_m for dec in self.decoders]}
+        return {name: [b for b in found if b is not None] for name, found in blocks.items()}
 
     def set_kernels(self, kernels: str) -> None:
         """Switch every layer to ``kernels`` (:func:`proin_pyg.nn.kernels.set_backend`: the
         parameters and ``state_dict`` stay as they are)."""
         check_kernels(kernels)
         self.kernels = kernels
-        self.init_args["kernels"] = kernels
         set_backend(self, kernels)
 
     def forward(self, data: HeteroData, return_attention: Optional[bool] = None) -> ProInOutput:
