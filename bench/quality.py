@@ -21,10 +21,10 @@ import lightning.pytorch as pl
 import torch
 import yaml
 
-from proin_pyg.execution import Execution
 from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.data import ScenarioDataModule
 from proin_pyg.data.generated import GeneratedDataModule
+from proin_pyg.execution import Execution
 from proin_pyg.files import remove_stale_temporaries, temporary_name
 from proin_pyg.module import ProInModule
 from proin_pyg.nn import ProIn
