@@ -1,6 +1,6 @@
 """Reading saved checkpoint files (``.ckpt``) without running code from them, with errors that name
 the file. (Saving them: :mod:`proin_pyg.checkpoint_io`; activation checkpointing, recomputing
-activations in the backward pass, is the network's ``checkpoint_stages`` option and unrelated.)
+activations in the backward pass, is the ``checkpoint_stages`` execution option (:mod:`proin_pyg.execution`) and unrelated.)
 
 Checkpoints are read with ``torch.load(weights_only=True)``: only tensors and plain values
 (dicts, lists, numbers, strings, ...) are unpickled, so a file carrying a pickled payload is
