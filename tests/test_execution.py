@@ -83,9 +83,13 @@ def test_a_stage_in_checkpoint_stages_is_checkpointed_and_only_it(kernels: str,
 
     calls: list[int] = []
     # the modules (the packages export functions of the same names)
-    for where in map(importlib.import_module, ("proin_pyg.nn.interaction", "proin_pyg.nn.kernels.interaction")):
-        original = where.checkpoint
-        monkeypatch.setattr(where, "checkpoint", lambda fn, *a, _o=original, **k: calls.append(1) or _o(fn, *a, **k))
+    for name in ("proin_pyg.nn.interaction", "proin_pyg.nn.kernels.interaction"):
+        where = importlib.import_module(name)
+
+        def counted(fn, *args, _original=where.checkpoint, **kwargs):  # noqa: ANN001, ANN202
+            calls.append(1)
+            return _original(fn, *args, **kwargs)
+        monkeypatch.setattr(where, "checkpoint", counted)
     torch.manual_seed(0)
     net = ProIn(hidden=16, a2a_layers=2).train()
     data = random_scene(6, 50)
@@ -161,7 +165,8 @@ def test_old_configs_and_typed_options_are_migrated(tmp_path: Path) -> None:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         argv = migrate_argv(["fit", "-c", str(folder / "old_demo.yaml"), "-c", str(REPO / "conf" / "av1.yaml"),
-                             "--model.model.chunk_edges=512", "--model.init_args.model.init_args.hidden", "8"])
+                             "--model.model.chunk_edges=512",
+                             "--model.init_args.model.init_args.hidden", "8"])
     assert len([w for w in caught if issubclass(w.category, ExecutionOptionWarning)]) == 2
     assert argv[3:] == ["-c", str(REPO / "conf" / "av1.yaml"), "--execution.chunk_edges=512",
                         "--model.init_args.model.init_args.hidden", "8"]  # the rest unchanged
@@ -173,6 +178,9 @@ def test_old_configs_and_typed_options_are_migrated(tmp_path: Path) -> None:
             "init_args": {"kernels": "reference", "chunk_edges": 64}}}}}, "x.yaml")
     assert both["execution"] == {"kernels": "fused", "chunk_edges": 64}  # the section wins
     assert migrate_config({"model": {"init_args": {"model": {"init_args": {"hidden": 8}}}}}, "x") is None
+    with pytest.warns(ExecutionOptionWarning):
+        equals = migrate_argv([f"--config={folder / 'old_demo.yaml'}"])
+    assert equals[0] == "--config" and yaml.safe_load(equals[1])["execution"] == {"kernels": "reference"}
 
 
 def test_an_old_config_and_overlay_run_with_their_execution_options(tmp_path: Path,
@@ -186,8 +194,8 @@ def test_an_old_config_and_overlay_run_with_their_execution_options(tmp_path: Pa
     monkeypatch.chdir(tmp_path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        cli = ProInCLI(LightningModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
-                       run=False, auto_configure_optimizers=False,
+        cli = ProInCLI(LightningModule, LightningDataModule, subclass_mode_model=True,
+                       subclass_mode_data=True, run=False, auto_configure_optimizers=False,
                        args=["-c", str(folder / "old_demo.yaml"), "-c", str(folder / "old_lean.yaml"),
                              "--trainer.logger", "false", "--trainer.callbacks", "[]"])
     assert len([w for w in caught if issubclass(w.category, ExecutionOptionWarning)]) == 3
@@ -233,9 +241,11 @@ def test_an_old_checkpoint_resumes_training_from_the_command_line(generated_root
 
     monkeypatch.chdir(tmp_path)
     main(["fit", "-c", str(REPO / "conf" / "demo.yaml"), "--data.init_args.root", str(generated_root),
-          "--data.init_args.num_scenes", "40", "--data.init_args.seed", "3", "--data.init_args.num_workers", "0",
+          "--data.init_args.num_scenes", "40", "--data.init_args.seed", "3",
+          "--data.init_args.num_workers", "0",
           "--trainer.enable_progress_bar", "false", "--ckpt_path", str(OLD_CKPT),
-          "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1",
+          "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "1",
+          "--trainer.limit_val_batches", "1",
           "--no_test_after_fit"])
     old = torch.load(OLD_CKPT, weights_only=True)
     new = torch.load(tmp_path / "runs" / "demo" / "checkpoints" / "last.ckpt", weights_only=True)

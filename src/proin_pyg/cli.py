@@ -25,7 +25,7 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from proin_pyg.cli_checkpoint import (NETWORK, apply_checkpoint_network, move_outputs, pop_option,
                                       resolve_ckpt_path, typed_options)
-from proin_pyg.execution import EXECUTION, Execution, ExecutionOptionWarning, migrate_argv
+from proin_pyg.execution import EXECUTION, Execution, ExecutionOptionWarning, migrate_argv, migrate_config
 from proin_pyg.network_fit import DATA_FIXED_ARGS, network_mismatches
 
 
@@ -86,6 +86,8 @@ class ProInCLI(LightningCLI):
         # remember what was typed: with --ckpt_path a typed network value is refused, a -c one replaced
         if isinstance(args, (dict, Namespace)):
             self._typed: set[str] = set()
+            if isinstance(args, dict):
+                args = migrate_config(args, "args") or args
             return super().parse_arguments(parser, args)
         argv = migrate_argv(list(sys.argv[1:] if args is None else args))
         self._typed = typed_options(argv)

@@ -206,6 +206,10 @@ def migrate_argv(argv: Sequence[str]) -> list[str]:
             out += [token, value if migrated is None else yaml.safe_dump(migrated, sort_keys=False)]
             i += 2
             continue
+        if isinstance(token, str) and token.startswith("--config="):
+            out += migrate_argv(["--config", token.split("=", 1)[1]])
+            i += 1
+            continue
         if isinstance(token, str) and token.startswith("--"):
             option, eq, rest = token[2:].partition("=")
             parts = [p for p in option.split(".") if p != "init_args"]
