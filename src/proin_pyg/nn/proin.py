@@ -165,6 +165,8 @@ class ProIn(nn.Module):
         check_kernels(kernels)
         self.kernels = kernels
         set_backend(self, kernels)
+        if getattr(self, "execution", None) is not None:  # the options Execution.apply left
+            self.execution.kernels = kernels
 
     def forward(self, data: HeteroData, return_attention: Optional[bool] = None) -> ProInOutput:
         """
