@@ -24,6 +24,7 @@ import yaml
 from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.data import ScenarioDataModule
 from proin_pyg.data.generated import GeneratedDataModule
+from proin_pyg.execution import Execution
 from proin_pyg.files import remove_stale_temporaries, temporary_name
 from proin_pyg.module import ProInModule
 from proin_pyg.nn import ProIn
@@ -78,7 +79,7 @@ def network(cfg: dict[str, Any], args: argparse.Namespace, **switches: bool) -> 
     for item in args.model_arg:
         name, _, value = item.partition("=")
         init[name] = yaml.safe_load(value)
-    return ProIn(**init, **switches)
+    return Execution(**(cfg.get("execution") or {})).apply(ProIn(**init, **switches))
 
 
 def evaluate(module: ProInModule, dm: pl.LightningDataModule, epochs: int, args: argparse.Namespace

@@ -51,7 +51,10 @@ FINGERPRINTS = [
 def test_single_agent_network_is_bit_equal_to_the_one_before_the_joint_decoder(
         joint_off, args, seed, scenes, dilations, keys, weights, outputs) -> None:
     torch.manual_seed(seed)
+    args = dict(args)
+    kernels = args.pop("kernels")  # how it runs: an execution option since issue 27
     net = ProIn(hist_steps=20, future_steps=30, **args, **joint_off).eval()
+    net.set_kernels(kernels)
     state = net.state_dict()
     assert hashlib.sha256("|".join(state).encode()).hexdigest() == keys
     assert _sha(*state.values()) == weights
@@ -98,7 +101,8 @@ def test_scene_mean_and_world_probabilities_by_hand() -> None:
 
 def test_joint_network_gives_one_probability_per_world_and_scene() -> None:
     torch.manual_seed(0)
-    net = ProIn(hidden=16, joint_worlds=True, kernels="reference").eval()
+    net = ProIn(hidden=16, joint_worlds=True).eval()
+    net.set_kernels("reference")
     scenes = [random_scene(5, 40, seed=1), random_scene(4, 30, seed=2)]
     for s in scenes:
         s["agent"].is_scored[:3] = True  # three scored agents

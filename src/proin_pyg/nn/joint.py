@@ -75,20 +75,17 @@ class JointDecoder(Decoder):
     """A :class:`~proin_pyg.nn.heads.Decoder` whose K modes are K worlds of the scene.
 
     Args:
-        hidden, num_modes, future_steps, m2a_layers, zero_init, checkpoint, chunk_edges,
-            detach_scores, conv: as for :class:`~proin_pyg.nn.heads.Decoder`.
+        hidden, num_modes, future_steps, m2a_layers, zero_init, detach_scores, conv: as for
+            :class:`~proin_pyg.nn.heads.Decoder`.
         world_layers: layers of the mode-mode interaction (W2W), >= 1.
     """
 
     def __init__(self, hidden: int, num_modes: int, future_steps: int, m2a_layers: int,
-                 zero_init: bool = False, checkpoint: bool = False,
-                 chunk_edges: int = 32768, detach_scores: Union[DetachScores, bool] = "none",
+                 zero_init: bool = False, detach_scores: Union[DetachScores, bool] = "none",
                  conv: Union[str, Callable[..., nn.Module], None] = None, world_layers: int = 1) -> None:
-        super().__init__(hidden, num_modes, future_steps, m2a_layers, zero_init, checkpoint,
-                         chunk_edges, detach_scores, conv)
+        super().__init__(hidden, num_modes, future_steps, m2a_layers, zero_init, detach_scores, conv)
         self.num_modes = num_modes
-        self.w2w = InteractionBlock(world_layers, hidden, hidden, hidden, zero_init=zero_init,
-                                    checkpoint=checkpoint, chunk_edges=chunk_edges, conv=conv)
+        self.w2w = InteractionBlock(world_layers, hidden, hidden, hidden, zero_init=zero_init, conv=conv)
 
     def forward(self, a: Tensor, pos: Tensor, lane: Tensor, l2m_index: Tensor,  # type: ignore[override]
                 l2m_attr: Tensor, return_attention: bool = False, copies: int = 1,
