@@ -54,9 +54,9 @@ class TrajectoryHead(nn.Module):
         self.mlps = GroupedMLP(num_modes, hidden, hidden, future_steps * 2)
 
     def forward(self, modes: Tensor, pos: Tensor) -> Tensor:
-        n = pos.size(0)
-        off = self.mlps(modes.view(n, self.num_modes, -1))
-        return off.view(n, self.num_modes, self.future_steps, 2) + pos[:, None, None]
+        # sizes from K and F only (no view(N, ...)): torch.export then accepts N = 1 (issue 25)
+        off = self.mlps(modes.unflatten(0, (-1, self.num_modes)))
+        return off.unflatten(-1, (self.future_steps, 2)) + pos[:, None, None]
 
 
 class ScoreHead(nn.Module):

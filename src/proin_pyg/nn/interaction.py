@@ -30,6 +30,7 @@ from torch.utils.checkpoint import checkpoint
 from torch_geometric.nn import MessagePassing
 from torch_geometric.utils import softmax
 
+from .sums import index_sum
 from .mlp import MLP, make_norm
 
 
@@ -132,6 +133,12 @@ class InteractionConv(MessagePassing):
         if self._keep_alpha:
             self._alpha = alpha
         return alpha * self.w3(g)
+
+    def aggregate(self, inputs: Tensor, index: Tensor, ptr: Optional[Tensor] = None,
+                  dim_size: Optional[int] = None) -> Tensor:
+        """The sum over each target's messages as ``index_add_`` (:func:`~proin_pyg.nn.sums.index_sum`:
+        exports as ONNX ScatterND); [E, C] -> [dim_size, C]."""
+        return index_sum(inputs, index, dim_size)
 
     def finish(self, out: Tensor, x_dst: Tensor) -> Tensor:
         """The post block on a' [Nd, hidden] (identity for post="none"): [Nd, D] or [Nd, hidden].

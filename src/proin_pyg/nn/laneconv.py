@@ -12,13 +12,14 @@ This module is the definition and imports no backend: ``FusedLaneConv`` and ``Fu
 """
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Mapping, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.nn import MessagePassing
 
+from .sums import index_sum
 from .mlp import make_norm
 
 
@@ -50,6 +51,19 @@ def stack_relations(edge_index_dict: Mapping[str, Tensor], relations: Sequence[s
         return (torch.empty(2, 0, dtype=torch.long, device=device),
                 torch.empty(0, dtype=torch.long, device=device))
     return torch.cat(parts, 1), torch.cat(types)
+
+
+def concat_relations(edges: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
+    """:func:`stack_relations` of one edge list per relation, in weight order (empty ones
+    included): no test of a size, so it exports for any edge count.
+
+    Shapes: R x long [2, E_r] -> edge_index [2, ΣE_r], edge_type [ΣE_r].
+    """
+    if not edges:
+        return torch.empty(2, 0, dtype=torch.long), torch.empty(0, dtype=torch.long)
+    types = [torch.full((ei.size(1),), r, dtype=torch.long, device=ei.device)
+             for r, ei in enumerate(edges)]
+    return torch.cat(list(edges), 1), torch.cat(types)
 
 
 class LaneConv(MessagePassing):
@@ -94,6 +108,12 @@ class LaneConv(MessagePassing):
 
     def message(self, x_j: Tensor) -> Tensor:
         return x_j
+
+    def aggregate(self, inputs: Tensor, index: Tensor, ptr: Optional[Tensor] = None,
+                  dim_size: Optional[int] = None) -> Tensor:
+        """The sum over each target's messages as ``index_add_`` (:func:`~proin_pyg.nn.sums.index_sum`:
+        exports as ONNX ScatterND); [E, C] -> [dim_size, C]."""
+        return index_sum(inputs, index, dim_size)
 
     def fuse_block(self, y: Tensor, x: Tensor) -> Tensor:
         """LaneGCN's fuse block: ReLU(x + Norm(Linear(ReLU(Norm(y))))). Part of the backend hook."""

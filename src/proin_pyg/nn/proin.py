@@ -13,7 +13,7 @@ from .encoders import AgentEncoder, MapEncoder
 from .heads import Decoder, DetachScores, detach_scores_mode, mode_softmax
 from .interaction import InteractionBlock, layer_factory, layer_path, repeat_targets
 from .kernels import KERNELS, check_kernels, set_backend  # the one selection point of nn/
-from .laneconv import lane_relations, stack_relations
+from .laneconv import concat_relations, lane_relations
 
 AttentionDict = dict[str, list[tuple[Tensor, Tensor]]]
 __all__ = ["KERNELS", "STAGES", "ProIn", "ProInOutput"]
@@ -167,49 +167,79 @@ class ProIn(nn.Module):
         Returns:
             :class:`ProInOutput` with traj [H, N, K, F, 2], logits/prob [H, N, K].
         """
-        want_att = self.return_attention if return_attention is None else return_attention
         agent, lane = data["agent"], data["lane"]
         num_agents, k = agent.num_nodes, self.num_modes
         apos, lpos = agent.pos, lane.pos
         # mode i*K + k belongs to agent i (agent-major); do not trust batched mode.agent_index
         if "mode" in data.node_types and data["mode"].num_nodes not in (None, num_agents * k):
             raise ValueError(f"{data['mode'].num_nodes} mode nodes, expected {num_agents} x {k}")
+        mismatch = lane_relation_mismatch(data.edge_types, self.relations)  # metadata only: no sync
+        if mismatch:
+            raise ValueError(mismatch)
+        lane_ei = [data["lane", rel, "lane"].edge_index if ("lane", rel, "lane") in data.edge_types
+                   else torch.empty(2, 0, dtype=torch.long, device=apos.device) for rel in self.relations]
+        l2m = None
+        if ("lane", "to", "mode") in data.edge_types:  # materialised by AddModeNodes(lane_mode_edges=True)
+            l2m = _edges(data, ("lane", "to", "mode"), lpos, apos.repeat_interleave(k, 0))
+        return self.forward_tensors(
+            agent.x, apos, agent.type if self.num_agent_types > 0 else None, lane.x, lpos,
+            *_edges(data, ("agent", "to", "lane"), apos, lpos),
+            *_edges(data, ("lane", "to", "agent"), lpos, apos),
+            *_edges(data, ("agent", "to", "agent"), apos, apos),
+            lane_ei, l2m, return_attention)
 
+    # ---- the tensor entry point (issue 25): everything of forward after reading the HeteroData
+    def forward_tensors(self, agent_x: Tensor, agent_pos: Tensor, agent_type: Optional[Tensor],
+                        lane_x: Tensor, lane_pos: Tensor, a2l_index: Tensor, a2l_attr: Tensor,
+                        l2a_index: Tensor, l2a_attr: Tensor, a2a_index: Tensor, a2a_attr: Tensor,
+                        lane_edges: Sequence[Tensor], l2m: Optional[tuple[Tensor, Tensor]] = None,
+                        return_attention: Optional[bool] = None) -> ProInOutput:
+        """The network on plain tensors (``forward`` reads them from a ``HeteroData`` and calls
+        this; :mod:`proin_pyg.export` exports it).
+
+        Args:
+            agent_x: [N, T, 3]; agent_pos: [N, 2]; agent_type: long [N] (ignored, may be ``None``,
+                when ``num_agent_types == 0``).
+            lane_x: [L, 4 + A]; lane_pos: [L, 2].
+            a2l_index, a2l_attr: agent -> lane edges long [2, E], [E, 2] (source - target
+                position); l2a_*: lane -> agent; a2a_*: agent -> agent (same layout).
+            lane_edges: one long [2, E_r] per relation of ``self.relations``, in that order
+                ([2, 0] for an absent relation).
+            l2m: lane -> mode edges ([2, E], [E, 2]; mode i*K + k of agent i), or ``None``: every
+                mode of agent i attends over agent i's lane -> agent edges.
+            return_attention: override the constructor's flag.
+
+        Returns:
+            :class:`ProInOutput` with traj [H, N, K, F, 2], logits/prob [H, N, K].
+        """
+        want_att = self.return_attention if return_attention is None else return_attention
+        k, apos = self.num_modes, agent_pos
         att: AttentionDict = {}
 
         def record(name: str, ei: Tensor, weights: Optional[list[Tensor]]) -> None:
             if want_att and weights:
                 att[name] = [(ei, w) for w in weights]
 
-        a = self.agent_encoder(agent.x, agent.type if self.num_agent_types > 0 else None)
-
-        mismatch = lane_relation_mismatch(data.edge_types, self.relations)  # metadata only: no sync
-        if mismatch:
-            raise ValueError(mismatch)
-        lane_ei = {rel: data["lane", rel, "lane"].edge_index for rel in self.relations
-                   if ("lane", rel, "lane") in data.edge_types}
-        lane_index, lane_type = stack_relations(lane_ei, self.relations)
-        a2l = _edges(data, ("agent", "to", "lane"), apos, lpos)
-        m, w = self.map_encoder(lane.x, a, *a2l, lane_index.to(apos.device),
+        a = self.agent_encoder(agent_x, agent_type if self.num_agent_types > 0 else None)
+        lane_index, lane_type = concat_relations(lane_edges)
+        m, w = self.map_encoder(lane_x, a, a2l_index, a2l_attr, lane_index.to(apos.device),
                                 lane_type.to(apos.device), want_att)
-        record("a2l", a2l[0], w)
+        record("a2l", a2l_index, w)
 
-        l2a = _edges(data, ("lane", "to", "agent"), lpos, apos)
         if self.m2a_e is not None:
-            a, w = self.m2a_e(m, a, *l2a, want_att)
-            record("m2a_e", l2a[0], w)
+            a, w = self.m2a_e(m, a, l2a_index, l2a_attr, want_att)
+            record("m2a_e", l2a_index, w)
         if self.a2a is not None:
-            a2a = _edges(data, ("agent", "to", "agent"), apos, apos)
-            a, w = self.a2a(a, a, *a2a, want_att)
-            record("a2a", a2a[0], w)
+            a, w = self.a2a(a, a, a2a_index, a2a_attr, want_att)
+            record("a2a", a2a_index, w)
         if self.m2a_s is not None:
-            a, w = self.m2a_s(m, a, *l2a, want_att)
-            record("m2a_s", l2a[0], w)
+            a, w = self.m2a_s(m, a, l2a_index, l2a_attr, want_att)
+            record("m2a_s", l2a_index, w)
 
-        if ("lane", "to", "mode") in data.edge_types:  # materialised by AddModeNodes(lane_mode_edges=True)
-            l2m, copies = _edges(data, ("lane", "to", "mode"), lpos, apos.repeat_interleave(k, 0)), 1
+        if l2m is not None:
+            copies = 1
         else:  # every mode of agent i attends over agent i's lanes
-            l2m, copies = l2a, k
+            l2m, copies = (l2a_index, l2a_attr), k
         l2m_index = repeat_targets(*l2m, copies)[0] if want_att else l2m[0]
         trajs, logits = [], []
         for h, dec in enumerate(self.decoders):

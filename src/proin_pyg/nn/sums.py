@@ -1,0 +1,22 @@
+"""The layers' neighbourhood sum, written as ``index_add_`` (issue 25).
+
+PyG's sum aggregation broadcasts the index and calls ``scatter_add_``, which ONNX exports as
+``ScatterElements`` (slow in onnxruntime: 13-15 ms per LaneConv sum at hidden 128); the same sum as
+``index_add_`` exports as ``ScatterND`` with a row index (docs/export.md has the timings). Eager
+results are the same sums (float32 rounding: the order of the additions may differ).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+from torch import Tensor
+
+
+def index_sum(src: Tensor, index: Tensor, dim_size: Optional[int] = None) -> Tensor:
+    """out[i] = Σ_{e: index[e] = i} src[e].
+
+    Shapes: src [E, *], index long [E] -> [dim_size, *] (``dim_size`` default: index.max() + 1).
+    """
+    if dim_size is None:
+        dim_size = int(index.max()) + 1 if index.numel() else 0
+    return src.new_zeros((dim_size, *src.shape[1:])).index_add_(0, index, src)
