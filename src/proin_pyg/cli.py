@@ -4,7 +4,8 @@
 chosen in the YAML by ``class_path``. ``proin synth ...`` generates scenarios in the official
 formats, ``proin plot ...`` draws predictions and attention maps of a checkpoint, ``proin forecast ...``
 predicts raw scenario files (AV1 CSV + maps, AV2 folder) with a checkpoint, ``proin malloc
-jemalloc|tcmalloc`` prints the environment that runs a command with that allocator. ``proin --help``
+jemalloc|tcmalloc`` prints the environment that runs a command with that allocator, ``proin
+export ...`` writes a checkpoint as ONNX (docs/export.md). ``proin --help``
 lists them all, one line each (:data:`COMMAND_HELP`).
 """
 from __future__ import annotations
@@ -212,6 +213,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "malloc": ("proin_pyg.memory", "main_malloc"),
     "table": ("proin_pyg.tables", "main"),
     "ensemble-heads": ("proin_pyg.ensemble_report", "main"),
+    "export": ("proin_pyg.export_cli", "main_export"),
 }
 
 
@@ -227,6 +229,7 @@ COMMAND_HELP: dict[str, str] = {
     "malloc": "print the environment that runs a command with jemalloc or tcmalloc",
     "table": "the paper's tables: rows x seeds as resumable runs, mean ± std, paired intervals",
     "ensemble-heads": "a self-ensemble checkpoint's heads alone against their k-means ensemble",
+    "export": "a checkpoint as ONNX (model.onnx + model.json), checked in onnxruntime against torch",
 }
 
 

@@ -28,9 +28,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 from torch_geometric.nn import MessagePassing
-from torch_geometric.utils import softmax
 
-from .sums import index_sum
+from .sums import index_sum, segment_softmax
 from .mlp import MLP, make_norm
 
 
@@ -129,7 +128,7 @@ class InteractionConv(MessagePassing):
                 ptr: Optional[Tensor], size_i: Optional[int]) -> Tensor:
         """α_ij ⊙ (g_ij W3) [E, hidden], with aw_i = a_i W1 and m_j per edge."""
         g = self.phi2(torch.cat([aw_i, m_j, self.phi1(edge_attr)], dim=-1))  # eq. 3
-        alpha = softmax(self.phi3(g), index, ptr, size_i)  # per target i and channel
+        alpha = segment_softmax(self.phi3(g), index, size_i)  # per target i and channel
         if self._keep_alpha:
             self._alpha = alpha
         return alpha * self.w3(g)

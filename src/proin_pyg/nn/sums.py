@@ -20,3 +20,20 @@ def index_sum(src: Tensor, index: Tensor, dim_size: Optional[int] = None) -> Ten
     if dim_size is None:
         dim_size = int(index.max()) + 1 if index.numel() else 0
     return src.new_zeros((dim_size, *src.shape[1:])).index_add_(0, index, src)
+
+
+def segment_softmax(src: Tensor, index: Tensor, num_nodes: Optional[int] = None) -> Tensor:
+    """Softmax of ``src`` over the entries of each target (PyG's ``softmax(src, index)``, the same
+    formula: max-shifted, + 1e-16 in the denominator), its sum as :func:`index_sum` (ONNX
+    ScatterND); the maximum stays PyG's ``scatter(reduce="max")`` (ONNX ScatterElements, max).
+
+    Shapes: src [E, C], index long [E] -> [E, C].
+    """
+    from torch_geometric.utils import scatter
+
+    if num_nodes is None:
+        num_nodes = int(index.max()) + 1 if index.numel() else 0
+    src_max = scatter(src.detach(), index, 0, dim_size=num_nodes, reduce="max")
+    out = (src - src_max.index_select(0, index)).exp()
+    out_sum = index_sum(out, index, num_nodes) + 1e-16
+    return out / out_sum.index_select(0, index)

@@ -5,7 +5,8 @@
 
 - ``"reference"``: the layers as defined (:mod:`proin_pyg.nn.interaction`,
   :mod:`proin_pyg.nn.laneconv`), plain PyG ``MessagePassing.propagate`` and
-  ``torch_geometric.utils.softmax``; no host synchronisation, any device, ``torch.compile``-able.
+  a softmax with ``index_add_`` sums (:mod:`proin_pyg.nn.sums`); no host synchronisation, any
+  device, ``torch.compile``-able and ONNX-exportable (docs/export.md).
 - ``"fused"``: the subclasses of this package, :class:`FusedInteractionConv`,
   :class:`FusedInteractionBlock`, :class:`FusedLaneConv` and :class:`FusedLaneConvs` (folded
   weights, target-sorted edges, CSR products; first-order autograd only), faster on a CPU
