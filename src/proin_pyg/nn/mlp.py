@@ -68,7 +68,9 @@ class GroupedLinear(nn.Module):
             k, i, o = self.weight.shape
             w = self.weight.permute(1, 0, 2).reshape(i, k * o)
             return (x[:, 0] @ w).view(-1, k, o) + self.bias
-        return torch.einsum("nki,kio->nko", x, self.weight) + self.bias
+        # one bmm over K (what einsum("nki,kio->nko") runs, same bits); written out, as einsum's
+        # size-1 shortcuts keep torch.export from accepting N = 1 (issue 25)
+        return torch.bmm(x.transpose(0, 1), self.weight).transpose(0, 1) + self.bias
 
 
 class GroupedMLP(nn.Module):
