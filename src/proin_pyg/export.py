@@ -29,9 +29,9 @@ EDGES: dict[str, tuple[str, str, str]] = {"a2l": ("agent", "to", "lane"), "l2a":
                                           "a2a": ("agent", "to", "agent")}
 OUTPUTS = ("traj", "prob")
 #: the frame of ``traj``: what model.json says of it
-OUTPUT_FRAME = ("scene frame of each scenario (the focal agent's position at the last observed step at "
-                "the origin, its heading along +x; ScenarioGraph.origin / rotation map it back to the "
-                "city frame), absolute positions in metres")
+OUTPUT_FRAME = ("scene frame of each scenario (docs/schema.md): origin at the focal agent's position at "
+                "the last observed step, x along its heading; absolute positions in metres; city frame: "
+                "world = traj @ rotation[0].T + origin (ScenarioGraph.origin, rotation)")
 
 
 def input_names(relations: Sequence[str]) -> list[str]:
