@@ -74,7 +74,7 @@ def check_batches(scenes: list[ScenarioGraph]) -> dict[str, Batch]:
     if len(scenes) < 3:
         raise ValueError(f"the check needs at least 3 scenes, got {len(scenes)}")
     return {"batch of 2": Batch.from_data_list(scenes[:2]),
-            f"batch of {len(scenes) - 1}": Batch.from_data_list(scenes[1:]),
+            f"batch of {len(scenes)}": Batch.from_data_list(scenes),
             "one agent": Batch.from_data_list([one_agent(scenes[0])]),
             "no left/right edges": Batch.from_data_list([without(scenes[-1])])}
 
