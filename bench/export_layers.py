@@ -4,7 +4,8 @@
 
 Each layer of one AV1 scene (its own edges and sizes) is exported alone at opset 18 twice: with
 PyG's ``MessagePassing.aggregate`` and ``torch_geometric.utils.softmax`` (ONNX ScatterElements) and
-with the layers' ``index_add_`` sums (ScatterND). 1 thread, median of 50 runs after 5 warm-ups.
+with the layers' ``index_add_`` sums (ScatterND). 1 thread; the two files' runs interleaved, 100
+each after 5 warm-ups; min (median) ms.
 """
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ def pyg_sums():
         InteractionConv.aggregate, LaneConv.aggregate, interaction.segment_softmax = saved
 
 
-def ort_ms(module: nn.Module, args: tuple, dims: tuple, path: Path, runs: int = 50) -> float:
+def session(module: nn.Module, args: tuple, dims: tuple, path: Path) -> tuple:
+    """(onnxruntime session with 1 thread, its feeds) of ``module`` exported at opset 18."""
     import onnxruntime as ort
 
     with torch.no_grad(), warnings.catch_warnings():
@@ -50,16 +52,20 @@ def ort_ms(module: nn.Module, args: tuple, dims: tuple, path: Path, runs: int = 
                           verbose=False)
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = opts.inter_op_num_threads = 1
-    session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    feeds = {i.name: a.numpy() for i, a in zip(session.get_inputs(), args)}
-    for _ in range(5):
-        session.run(None, feeds)
-    times = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        session.run(None, feeds)
-        times.append(time.perf_counter() - t)
-    return sorted(times)[len(times) // 2] * 1e3
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return sess, {i.name: a.numpy() for i, a in zip(sess.get_inputs(), args)}
+
+
+def interleaved_ms(sessions: list[tuple], runs: int) -> list[tuple[float, float]]:
+    """(min, median) ms of each session, their runs interleaved (a busy CPU slows them alike)."""
+    times: list[list[float]] = [[] for _ in sessions]
+    for r in range(runs + 5):
+        for i, (sess, feeds) in enumerate(sessions):
+            t = time.perf_counter()
+            sess.run(None, feeds)
+            if r >= 5:
+                times[i].append((time.perf_counter() - t) * 1e3)
+    return [(min(t), sorted(t)[len(t) // 2]) for t in times]
 
 
 class Block(nn.Module):
@@ -106,12 +112,13 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--hidden", type=int, nargs="+", default=[32, 128])
     parser.add_argument("--scene", default=str(SHARED / "argoverse1" / "forecasting_sample" / "data" / "2645.csv"))
+    parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--map-dir", default=str(SHARED / "argoverse1" / "map_files"))
     args = parser.parse_args()
     torch.set_num_threads(1)
     scene = Batch.from_data_list([InteractionGraph()(load_scenario(args.scene, args.map_dir, {}))])
     print(f"one AV1 scene: {scene['agent'].num_nodes} agents, {scene['lane'].num_nodes} lanes; "
-          "onnxruntime, 1 thread, median ms")
+          "onnxruntime, 1 thread, min (median) ms")
     print("| layer | hidden | PyG scatter (ScatterElements) | index_add_ (ScatterND) |")
     print("|---|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as tmp:
@@ -120,11 +127,12 @@ def main() -> None:
             for name, (module, margs, dims) in layers(hidden, scene).items():
                 module.eval()
                 with pyg_sums():
-                    before = ort_ms(module, margs, dims, Path(tmp) / "a.onnx")
-                after = ort_ms(module, margs, dims, Path(tmp) / "b.onnx")
-                totals[0] += before
-                totals[1] += after
-                print(f"| {name} | {hidden} | {before:.2f} | {after:.2f} |", flush=True)
+                    old = session(module, margs, dims, Path(tmp) / "a.onnx")
+                new = session(module, margs, dims, Path(tmp) / "b.onnx")
+                (b_min, b_med), (a_min, a_med) = interleaved_ms([old, new], args.runs)
+                totals[0] += b_min
+                totals[1] += a_min
+                print(f"| {name} | {hidden} | {b_min:.2f} ({b_med:.2f}) | {a_min:.2f} ({a_med:.2f}) |", flush=True)
             print(f"| sum of the rows | {hidden} | {totals[0]:.2f} | {totals[1]:.2f} |", flush=True)
 
 
