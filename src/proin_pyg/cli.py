@@ -229,7 +229,7 @@ COMMAND_HELP: dict[str, str] = {
     "malloc": "print the environment that runs a command with jemalloc or tcmalloc",
     "table": "the paper's tables: rows x seeds as resumable runs, mean ± std, paired intervals",
     "ensemble-heads": "a self-ensemble checkpoint's heads alone against their k-means ensemble",
-    "export": "a checkpoint as ONNX (model.onnx + model.json), checked in onnxruntime against torch",
+    "export": "a checkpoint as ONNX (model.onnx + model.json), checked in onnxruntime",
 }
 
 
