@@ -98,7 +98,8 @@ def layers(hidden: int, scene) -> dict[str, tuple[nn.Module, tuple, tuple]]:
         out[name] = (block, (src, dst.clone(), inp[f"{key}_index"], inp[f"{key}_attr"]),
                      ({0: sd[0]}, {0: sd[1]}, *edge) if key != "a2a" else ({0: N}, {0: N}, *edge))
     block = Block(InteractionBlock(1, hidden, hidden, hidden), k)
-    out["M2A_m (lane->mode, K copies)"] = (block, (m, torch.randn(n * k, hidden), inp["l2a_index"], inp["l2a_attr"]),
+    modes = torch.randn(n * k, hidden)
+    out["M2A_m (lane->mode, K copies)"] = (block, (m, modes, inp["l2a_index"], inp["l2a_attr"]),
                                            ({0: L}, {0: Dim("NK")}, *edge))
     return out
 
@@ -111,7 +112,8 @@ def main() -> None:
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--hidden", type=int, nargs="+", default=[32, 128])
-    parser.add_argument("--scene", default=str(SHARED / "argoverse1" / "forecasting_sample" / "data" / "2645.csv"))
+    parser.add_argument("--scene",
+                        default=str(SHARED / "argoverse1" / "forecasting_sample" / "data" / "2645.csv"))
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--map-dir", default=str(SHARED / "argoverse1" / "map_files"))
     args = parser.parse_args()
@@ -132,7 +134,8 @@ def main() -> None:
                 (b_min, b_med), (a_min, a_med) = interleaved_ms([old, new], args.runs)
                 totals[0] += b_min
                 totals[1] += a_min
-                print(f"| {name} | {hidden} | {b_min:.2f} ({b_med:.2f}) | {a_min:.2f} ({a_med:.2f}) |", flush=True)
+                print(f"| {name} | {hidden} | {b_min:.2f} ({b_med:.2f}) | {a_min:.2f} ({a_med:.2f}) |",
+                      flush=True)
             print(f"| sum of the rows | {hidden} | {totals[0]:.2f} | {totals[1]:.2f} |", flush=True)
 
 

@@ -52,17 +52,15 @@ def test_forward_is_forward_tensors(net: dict) -> None:
     """``ProIn.forward`` and the tensor entry point on :func:`onnx_inputs` give the same bits."""
     torch.manual_seed(0)
     model = ProIn(hidden=8, kernels="reference", **net).eval()
-    kwargs = {k: net[k] for k in ("hist_steps", "future_steps", "lane_attr_dim", "num_agent_types",
-                                  "dilations") if k in net}
-    scene = _scene(4, 30, seed=1, **{"hist": kwargs.get("hist_steps", 20), "fut": kwargs.get("future_steps", 30),
-                                     "lane_attr_dim": kwargs.get("lane_attr_dim", 4),
-                                     "num_agent_types": kwargs.get("num_agent_types", 0),
-                                     "dilations": kwargs.get("dilations", (1, 2, 4))})
+    scene = _scene(4, 30, seed=1, hist=net.get("hist_steps", 20), fut=net.get("future_steps", 30),
+                   lane_attr_dim=net.get("lane_attr_dim", 4), num_agent_types=net.get("num_agent_types", 0),
+                   dilations=net.get("dilations", (1, 2, 4)))
     with torch.no_grad():
         ref = model(scene)
         inputs = onnx_inputs(scene, model.relations)
         traj, prob = TensorProIn(model)(*(inputs[n] for n in input_names(model.relations)))
-    assert traj.shape == (model.num_heads, 4, 6, model.future_steps, 2) and prob.shape == (model.num_heads, 4, 6)
+    h = model.num_heads
+    assert traj.shape == (h, 4, 6, model.future_steps, 2) and prob.shape == (h, 4, 6)
     assert torch.equal(traj, ref.traj) and torch.equal(prob, ref.prob)
 
 
@@ -167,7 +165,8 @@ def test_proin_export_writes_a_checked_model_and_its_description(fmt: str, av1_r
 
     net = dict(hidden=8) if fmt == "av1" else dict(AV2_NET, hidden=8, num_heads=2)
     _write_checkpoint(tmp_path / "m.ckpt", net)
-    scenes = (["--scenes", str(av1_root / "forecasting_sample" / "data"), "--map-dir", str(av1_root / "map_files")]
+    scenes = (["--scenes", str(av1_root / "forecasting_sample" / "data"),
+               "--map-dir", str(av1_root / "map_files")]
               if fmt == "av1" else ["--num-scenes", "3"])
     assert main(["export", "--ckpt", str(tmp_path / "m.ckpt"), "--out", str(tmp_path / "out" / "model.onnx"),
                  *scenes]) == 0

@@ -125,7 +125,8 @@ def _distinct_sizes(inputs: dict[str, Tensor]) -> dict[str, Tensor]:
             while e in taken and e > 2:
                 e -= 1
             if e < 2 or e in taken:
-                raise ValueError(f"the example batch needs ≥ 2 edges of every kind ({name}: {value.size(1)})")
+                raise ValueError("the example batch needs ≥ 2 edges of every kind "
+                                 f"({name}: {value.size(1)})")
             taken.add(e)
             out[name] = value[:, :e]
             attr = name.replace("_index", "_attr")

@@ -42,7 +42,8 @@ def missing_packages() -> list[str]:
 def scene_paths(folder: Path) -> list[Path]:
     """The scenarios in ``folder``: its AV1 CSV files, else its AV2 scenario folders (sorted)."""
     csvs = sorted(folder.glob("*.csv"))
-    return csvs or sorted(p for p in folder.iterdir() if p.is_dir() and next(p.glob("scenario_*.parquet"), None))
+    return csvs or sorted(p for p in folder.iterdir()
+                          if p.is_dir() and next(p.glob("scenario_*.parquet"), None))
 
 
 def generated_scenes(fmt: str, folder: Path, count: int = 4) -> tuple[list[Path], Path | None]:
