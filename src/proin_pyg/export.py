@@ -28,6 +28,10 @@ INSTALL_HINT = ('proin export needs onnx, onnxruntime and onnxscript: pip instal
 EDGES: dict[str, tuple[str, str, str]] = {"a2l": ("agent", "to", "lane"), "l2a": ("lane", "to", "agent"),
                                           "a2a": ("agent", "to", "agent")}
 OUTPUTS = ("traj", "prob")
+#: onnxruntime's CPU ScatterND with ``reduction="add"`` splits its updates over the intra-op threads
+#: without guarding repeated indices (microsoft/onnxruntime#18048): with more than one thread a sum
+#: can lose updates (seen once: 0.06 m on 6 AV2 scenes). Run the exported model with one.
+ORT_THREADS = 1
 #: the frame of ``traj``: what model.json says of it
 OUTPUT_FRAME = ("scene frame of each scenario (docs/schema.md): origin at the focal agent's position at "
                 "the last observed step, x along its heading; absolute positions in metres; city frame: "
@@ -199,6 +203,7 @@ def describe(model: nn.Module, opset: int) -> dict[str, Any]:
                         {"name": "prob", "dtype": "float32", "shape": [h, "N", k]}],
             "output_frame": OUTPUT_FRAME, "T": t, "F": f, "K": k, "H": h,
             "uses_agent_type": bool(args.get("num_agent_types", 0)),
+            "onnxruntime_intra_op_threads": ORT_THREADS,
             "network": {key: value for key, value in args.items()}}
 
 
@@ -214,13 +219,20 @@ def run_onnx(session: Any, batch: HeteroData, relations: Sequence[str]) -> tuple
     return torch.from_numpy(traj), torch.from_numpy(prob)
 
 
+def ort_session(path: str | Path) -> Any:
+    """An onnxruntime CPU session of ``path`` with :data:`ORT_THREADS` intra-op threads."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = ORT_THREADS
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
 def compare(path: str | Path, model: nn.Module, batches: Mapping[str, HeteroData]
             ) -> dict[str, dict[str, float]]:
     """onnxruntime on the file at ``path`` against ``model`` (torch) on each named batch:
     name -> {agents, traj (max |Δ| in m), prob (max |Δ|)}."""
-    import onnxruntime as ort
-
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    session = ort_session(path)
     out = {}
     for name, batch in batches.items():
         with torch.no_grad():
