@@ -28,8 +28,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 from torch_geometric.nn import MessagePassing
-from torch_geometric.utils import softmax
 
+from .sums import index_sum, segment_softmax
 from .mlp import MLP, make_norm
 
 
@@ -128,10 +128,16 @@ class InteractionConv(MessagePassing):
                 ptr: Optional[Tensor], size_i: Optional[int]) -> Tensor:
         """α_ij ⊙ (g_ij W3) [E, hidden], with aw_i = a_i W1 and m_j per edge."""
         g = self.phi2(torch.cat([aw_i, m_j, self.phi1(edge_attr)], dim=-1))  # eq. 3
-        alpha = softmax(self.phi3(g), index, ptr, size_i)  # per target i and channel
+        alpha = segment_softmax(self.phi3(g), index, size_i)  # per target i and channel
         if self._keep_alpha:
             self._alpha = alpha
         return alpha * self.w3(g)
+
+    def aggregate(self, inputs: Tensor, index: Tensor, ptr: Optional[Tensor] = None,
+                  dim_size: Optional[int] = None) -> Tensor:
+        """The sum over each target's messages as ``index_add_`` (:func:`~proin_pyg.nn.sums.index_sum`:
+        exports as ONNX ScatterND); [E, C] -> [dim_size, C]."""
+        return index_sum(inputs, index, dim_size)
 
     def finish(self, out: Tensor, x_dst: Tensor) -> Tensor:
         """The post block on a' [Nd, hidden] (identity for post="none"): [Nd, D] or [Nd, hidden].
