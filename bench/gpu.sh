@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Training and inference benchmarks on a CUDA device, fp32 then bf16 autocast, the reference and the
-# fused network backends side by side (ProIn(kernels=...); under 10 minutes).
+# fused network backends side by side (execution.kernels; under 10 minutes).
 # Run from the repository root on a machine with a GPU: bash bench/gpu.sh
 # Goal: >= 1,000 training scenes/s on one H100 (an AV1 epoch of 205,942 scenes in < 3.5 minutes).
 #

@@ -51,7 +51,8 @@ def test_onnx_inputs_are_named_in_order_with_empty_absent_relations() -> None:
 def test_forward_is_forward_tensors(net: dict) -> None:
     """``ProIn.forward`` and the tensor entry point on :func:`onnx_inputs` give the same bits."""
     torch.manual_seed(0)
-    model = ProIn(hidden=8, kernels="reference", **net).eval()
+    model = ProIn(hidden=8, **net).eval()
+    model.set_kernels("reference")
     scene = _scene(4, 30, seed=1, hist=net.get("hist_steps", 20), fut=net.get("future_steps", 30),
                    lane_attr_dim=net.get("lane_attr_dim", 4), num_agent_types=net.get("num_agent_types", 0),
                    dilations=net.get("dilations", (1, 2, 4)))
@@ -68,7 +69,8 @@ def test_torch_export_accepts_one_agent() -> None:
     """heads.py sized its views by N (``view(n, ...)``) and GroupedLinear's einsum special-cases
     N = 1: a one-agent scene now exports and runs as eager does."""
     torch.manual_seed(0)
-    model = ProIn(hidden=8, kernels="reference").eval()
+    model = ProIn(hidden=8).eval()
+    model.set_kernels("reference")
     scene = _scene(1, 30, seed=2)
     inputs = onnx_inputs(scene, model.relations)
     args = tuple(inputs[n] for n in input_names(model.relations))

@@ -210,14 +210,15 @@ class ProIn(nn.Module):
             *_edges(data, ("agent", "to", "lane"), apos, lpos),
             *_edges(data, ("lane", "to", "agent"), lpos, apos),
             *_edges(data, ("agent", "to", "agent"), apos, apos),
-            lane_ei, l2m, return_attention)
+            lane_ei, l2m, return_attention, self._world_graph(data) if self.joint_worlds else None)
 
     # ---- the tensor entry point (issue 25): everything of forward after reading the HeteroData
     def forward_tensors(self, agent_x: Tensor, agent_pos: Tensor, agent_type: Optional[Tensor],
                         lane_x: Tensor, lane_pos: Tensor, a2l_index: Tensor, a2l_attr: Tensor,
                         l2a_index: Tensor, l2a_attr: Tensor, a2a_index: Tensor, a2a_attr: Tensor,
                         lane_edges: Sequence[Tensor], l2m: Optional[tuple[Tensor, Tensor]] = None,
-                        return_attention: Optional[bool] = None) -> ProInOutput:
+                        return_attention: Optional[bool] = None,
+                        world: Optional[WorldGraph] = None) -> ProInOutput:
         """The network on plain tensors (``forward`` reads them from a ``HeteroData`` and calls
         this; :mod:`proin_pyg.export` exports it).
 
@@ -232,12 +233,16 @@ class ProIn(nn.Module):
             l2m: lane -> mode edges ([2, E], [E, 2]; mode i*K + k of agent i), or ``None``: every
                 mode of agent i attends over agent i's lane -> agent edges.
             return_attention: override the constructor's flag.
+            world: the joint decoder's mode-mode edges and scenes (:func:`proin_pyg.nn.joint.world_graph`;
+                needed with ``joint_worlds``, which the ONNX export does not cover yet).
 
         Returns:
             :class:`ProInOutput` with traj [H, N, K, F, 2], logits/prob [H, N, K].
         """
         want_att = self.return_attention if return_attention is None else return_attention
         k, apos = self.num_modes, agent_pos
+        if self.joint_worlds and world is None:
+            raise ValueError("joint_worlds: forward_tensors needs the world graph (world=...)")
         att: AttentionDict = {}
 
         def record(name: str, ei: Tensor, weights: Optional[list[Tensor]]) -> None:
@@ -266,9 +271,9 @@ class ProIn(nn.Module):
             l2m, copies = (l2a_index, l2a_attr), k
         l2m_index = repeat_targets(*l2m, copies)[0] if want_att else l2m[0]
         trajs, logits = [], []
-        world = {"world": self._world_graph(data)} if self.joint_worlds else {}
+        extra = {"world": world} if self.joint_worlds else {}
         for h, dec in enumerate(self.decoders):
-            traj, logit, w = dec(a, apos, m, *l2m, want_att, copies, **world)
+            traj, logit, w = dec(a, apos, m, *l2m, want_att, copies, **extra)
             record("m2a_m" if h == 0 else f"m2a_m.{h}", l2m_index, w)
             trajs.append(traj)
             logits.append(logit)

@@ -1,6 +1,6 @@
 """The network backends: the reference layers and their fused twins, chosen in one place.
 
-``ProIn(kernels=...)`` and :meth:`ProIn.set_kernels <proin_pyg.nn.ProIn.set_kernels>` call
+``Execution(kernels=...).apply`` and :meth:`ProIn.set_kernels <proin_pyg.nn.ProIn.set_kernels>` call
 :func:`set_backend`, which picks the implementation of every layer:
 
 - ``"reference"``: the layers as defined (:mod:`proin_pyg.nn.interaction`,
