@@ -1,6 +1,10 @@
 # Argoverse 2 multi-agent (multi-world) forecasting, an overlay of conf/av2.yaml (issue 24):
 #   proin fit  -c conf/av2.yaml -c conf/av2_multi.yaml
 #   proin test -c conf/av2.yaml -c conf/av2_multi.yaml --ckpt_path <checkpoint>
+#   proin predict -c conf/av2.yaml -c conf/av2_multi.yaml --ckpt_path <checkpoint>
+#     -> runs/av2_multi/submission/proin_av2_multi.parquet: every scored track of each scenario, one
+#        probability per world shared by its tracks, worlds ranked with exact ties separated so
+#        that av2's reader keeps them aligned (proin_pyg.io.av2_parquet.rank_worlds)
 # Mode k of every agent is world k: the joint decoder (mode-mode interaction after M2A_m, one
 # world score per scene; proin_pyg.nn.joint), trained with the world-level winner-takes-all
 # (proin_pyg.losses.WorldLoss), evaluated with the av2 multi-agent metrics (test_avgMinFDE_6, ...,
@@ -13,6 +17,26 @@ trainer:
       init_args: {save_dir: runs/av2_multi, name: logs}
     - class_path: lightning.pytorch.loggers.TensorBoardLogger
       init_args: {save_dir: runs/av2_multi, name: logs}
+  # checkpoints written through a temporary beside them, then renamed (proin_pyg.checkpoint_io)
+  plugins:
+    - class_path: proin_pyg.checkpoint_io.AtomicCheckpointIO
+  callbacks:
+    # the best checkpoint by the multi-agent leaderboard's metric
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val_avgBrierMinFDE_6
+        mode: min
+        filename: "epoch{epoch:02d}-wbminfde{val_avgBrierMinFDE_6:.3f}"
+        auto_insert_metric_name: false
+    # last.ckpt after every epoch (for --ckpt_path last); the callback above keeps the best only
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {filename: last, save_top_k: 1}
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args: {logging_interval: epoch}
+    - class_path: proin_pyg.viz.PlotCallback
+      init_args: {every_n_epochs: 5, num_scenes: 2}
+    - class_path: proin_pyg.io.prediction_writer.SubmissionWriter
+      init_args: {format: av2, output: runs/av2_multi/submission/proin_av2_multi.parquet}
 model:
   class_path: proin_pyg.module.ProInModule
   init_args:

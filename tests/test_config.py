@@ -198,3 +198,8 @@ def test_multi_agent_overlay_gives_the_joint_decoder_world_loss_and_scored_scene
     assert cli.datamodule.extra_dataset_kwargs == {"keep_scored": True, "scored_margin": 50.0}
     assert {k: cli.model.model.init_args[k] for k in AV2} == AV2
     assert cli.trainer.default_root_dir.endswith("runs/av2_multi")
+    writer = [c for c in cli.trainer.callbacks if type(c).__name__ == "SubmissionWriter"]
+    assert [(w.format, w.output) for w in writer] == [
+        ("av2", "runs/av2_multi/submission/proin_av2_multi.parquet")]
+    monitors = [c.monitor for c in cli.trainer.callbacks if type(c).__name__ == "ModelCheckpoint"]
+    assert monitors == ["val_avgBrierMinFDE_6", None]

@@ -26,6 +26,7 @@ from proin_pyg.finite_inputs import non_finite_inputs, sanitize_inputs
 # the forecast helpers lived here: re-exported for ``from proin_pyg.module import ...``
 from proin_pyg.forecasts import (constant_velocity_fallback, focal_forecasts, focal_predictions,  # noqa: F401
                                  focal_scenes)
+from proin_pyg.forecasts_worlds import world_forecasts
 from proin_pyg.losses import ProInLoss
 from proin_pyg.metrics import BranchStats, forecasting_metric_collection, non_finite_forecasts
 from proin_pyg.network_fit import DATA_FIXED_ARGS, network_mismatches
@@ -408,7 +409,10 @@ class ProInModule(LightningModule):
         return Path(self.metrics_dir or (self.logger.log_dir if self.logger and self.logger.log_dir else "."))
 
     def predict_step(self, batch: HeteroData, batch_idx: int) -> dict[str, Any]:
-        """Focal-agent forecasts in the city frame: one entry per scene of the batch."""
+        """Focal-agent forecasts in the city frame: one entry per scene of the batch; with
+        ``multi_agent`` every scored agent's worlds (:func:`proin_pyg.forecasts_worlds.world_forecasts`)."""
+        if self.multi_agent:
+            return world_forecasts(batch, *self.predict_modes(batch))
         return focal_forecasts(batch, *self.predict_modes(batch))
 
 

@@ -10,6 +10,19 @@ Probabilities are per scenario and shared by every track of it; each given vecto
 sum to 1 (then checked with ``np.isclose`` like ``ChallengeSubmission``), and the tracks of one
 scenario must carry the same normalised vector. Rows are written scenario by scenario (first
 appearance), track by track (first appearance), k by k, like the official dict-order writer.
+
+Multi-agent submissions (``worlds=True``; issue 24): world k of a scenario is row k of *every* one
+of its tracks, but the official ``ChallengeSubmission.from_parquet`` sorts all rows by probability
+with pandas' default (unstable) sort before grouping them by track, so worlds of equal probability
+may come back in a different order for each track and the worlds fall apart. The writer therefore
+(:func:`rank_worlds`) writes each scenario's worlds in descending probability order (a stable sort:
+equal probabilities keep their index order, the order the project's metrics use), and where two
+probabilities are exactly equal it separates them all: ``p'_r = (p_r + ε (K - 1 - r)) /
+(1 + ε K (K - 1) / 2)`` for rank r, ε = :data:`WORLD_TIE_EPSILON` = 1e-9. ``p'`` sums to 1, is
+strictly decreasing (the float64 gaps are >= ~1e-9, far above rounding), keeps every value >= 0
+and moves each by < K ε. So the order av2 reads back is the ranking the metrics scored, the same
+for every track, and the top-k worlds are the same worlds (the metrics' brier term moves by
+< 2 K ε ≈ 1.2e-8 m). A vector without exact ties is written unchanged, only reordered.
 """
 from __future__ import annotations
 
@@ -34,6 +47,9 @@ SUBMISSION_SCHEMA = pa.schema([
     ("predicted_trajectory_x", _LIST),
     ("predicted_trajectory_y", _LIST),
 ])
+
+WORLD_TIE_EPSILON = 1e-9
+"""ε of :func:`rank_worlds`: how far apart exactly tied world probabilities are written."""
 
 Row = tuple[str, str, np.ndarray, np.ndarray]
 Scenarios = dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]
@@ -84,6 +100,37 @@ def collect_scenarios(rows: Iterable[Row]) -> Scenarios:
     return scenarios
 
 
+def rank_worlds(prob: np.ndarray, epsilon: float = WORLD_TIE_EPSILON) -> tuple[np.ndarray, np.ndarray]:
+    """The order to write a scenario's worlds in, and their probabilities then (module docstring).
+
+    Args:
+        prob: [K] probabilities, >= 0, summing to 1.
+    Returns:
+        order long [K] (a stable descending sort of ``prob``), probabilities float64 [K] in that
+        order: ``prob[order]``, or where two are exactly equal the strictly decreasing
+        ``(prob[order] + ε (K - 1 - r)) / (1 + ε K (K - 1) / 2)``.
+    """
+    p = np.asarray(prob, dtype=np.float64)
+    order = np.argsort(-p, kind="stable")
+    ranked = p[order]
+    if np.all(np.diff(ranked) < 0):
+        return order, ranked
+    k = len(ranked)
+    ranked = (ranked + epsilon * np.arange(k - 1, -1, -1)) / (1.0 + epsilon * k * (k - 1) / 2)
+    if not np.all(np.diff(ranked) < 0):  # cannot happen for probabilities in [0, 1]
+        raise ValueError(f"could not separate the tied world probabilities {p.tolist()}")
+    return order, ranked
+
+
+def ranked_scenarios(scenarios: Scenarios) -> Scenarios:
+    """Every scenario's worlds in :func:`rank_worlds` order, the same permutation for every track."""
+    out: Scenarios = {}
+    for scenario_id, (p, tracks) in scenarios.items():
+        order, ranked = rank_worlds(p)
+        out[scenario_id] = (ranked, {tid: t[order] for tid, t in tracks.items()})
+    return out
+
+
 def _list_array(values: np.ndarray) -> pa.Array:
     """``[R, 60]`` float64 -> Arrow list array of R lists of 60."""
     offsets = pa.array(np.arange(values.shape[0] + 1, dtype=np.int32) * values.shape[1])
@@ -108,18 +155,23 @@ def scenarios_to_table(scenarios: Scenarios) -> pa.Table:
     return pa.Table.from_arrays(columns, schema=SUBMISSION_SCHEMA)
 
 
-def write_av2_parquet(path: str | os.PathLike, rows: Iterable[Row]) -> None:
+def write_av2_parquet(path: str | os.PathLike, rows: Iterable[Row], worlds: bool = False) -> None:
     """Write an AV2 challenge parquet atomically (temporary file + ``os.replace``).
 
     Args:
         path: destination ``.parquet`` file.
-        rows: ``(scenario_id, track_id, trajectories (K, 60, 2) world coords, probabilities (K,))``.
+        rows: ``(scenario_id, track_id, trajectories (K, 60, 2) world coords, probabilities (K,))``;
+            for the multi-agent task one row per scored track, index k of every track of a
+            scenario being its world k.
+        worlds: the multi-agent layout: worlds ranked and ties separated (:func:`rank_worlds`), so
+            that av2's reader keeps them aligned across tracks. Off: rows are written k by k.
 
     Raises:
         TypeError/ValueError naming the scenario and track on a bad shape, NaN, bad probabilities,
         a duplicated track or tracks of one scenario disagreeing on the probabilities.
     """
-    table = scenarios_to_table(collect_scenarios(rows))
+    scenarios = collect_scenarios(rows)
+    table = scenarios_to_table(ranked_scenarios(scenarios) if worlds else scenarios)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
 

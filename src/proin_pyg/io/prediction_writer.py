@@ -7,6 +7,13 @@ At the end of ``predict`` this writer collects them and writes, atomically:
 * ``format: av2`` -> the Argoverse 2 challenge parquet (FORMATS.md §B6),
 * optionally one readable JSON per scenario (``json_dir``).
 
+For a multi-agent module (``ProInModule(multi_agent=True)``, :mod:`proin_pyg.forecasts_worlds`)
+the entries are scenes with every scored track and one probability per world: the AV2 parquet
+then holds every scored track of each scenario, its worlds ranked by probability with exact ties
+separated so that av2's reader keeps them aligned across tracks
+(:func:`proin_pyg.io.av2_parquet.rank_worlds`); the JSON holds every scored track. AV1 has no
+multi-agent task: ``format: av1`` refuses such predictions.
+
 A scenario whose network forecast was not finite carries the constant-velocity forecast of
 :func:`proin_pyg.forecasts.constant_velocity_fallback` (all K modes, probability 1/K each); the writer
 names every such scenario and prints their count, so that a leaderboard file still covers every
@@ -23,6 +30,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -78,6 +86,9 @@ class SubmissionWriter(BasePredictionWriter):
     def write_on_epoch_end(self, trainer: Trainer, pl_module: LightningModule, predictions: Any,
                            batch_indices: Any) -> None:
         batches = [b for b in _flatten(predictions) if b]
+        worlds = any(b.get("worlds", False) for b in batches)
+        if worlds and not all(b.get("worlds", False) for b in batches):
+            raise ValueError("predict returned single-agent and multi-agent batches together")
         scenarios = [(sid, city, tid, traj.numpy(), prob.numpy(), replaced)
                      for b in batches
                      for sid, city, tid, traj, prob, replaced in zip(
@@ -91,10 +102,16 @@ class SubmissionWriter(BasePredictionWriter):
             scenarios = [s for part in gathered for s in part]
         if not trainer.is_global_zero:
             return
-        self._write(_report_fallbacks(scenarios))
+        self._write(_report_fallbacks(scenarios), worlds)
 
-    def _write(self, scenarios: list[tuple[str, str, str, np.ndarray, np.ndarray]]) -> None:
+    def _write(self, scenarios: list[tuple[str, str, Any, np.ndarray, np.ndarray]],
+               worlds: bool = False) -> None:
+        """Write the entries ``(scenario_id, city, track_id, traj, prob)``: one focal track with
+        traj [K, F, 2], or (``worlds``) a list of A scored tracks with traj [A, K, F, 2]; prob [K]."""
         self._check_paths()
+        if worlds and self.format == "av1":
+            raise ValueError("the multi-agent (multi-world) predictions need format: av2; "
+                             "Argoverse 1 has no multi-agent task")
         # file names from data are checked before anything is written
         json_paths = [output_file(self.json_dir, sid, ".json") for sid, *_ in scenarios] if self.json_dir else []
         out = Path(self.output)
@@ -107,10 +124,23 @@ class SubmissionWriter(BasePredictionWriter):
             probs = {int(sid): prob for sid, _, _, _, prob in scenarios}
             write_av1_h5(out, preds, probs)
         else:
-            write_av2_parquet(out, ((sid, tid, traj, prob) for sid, _, tid, traj, prob in scenarios))
-        print(f"wrote {len(scenarios)} scenarios to {out}")
+            write_av2_parquet(out, _rows(scenarios, worlds), worlds=worlds)
+        tracks = f" ({sum(len(s[2]) for s in scenarios)} scored tracks)" if worlds else ""
+        print(f"wrote {len(scenarios)} scenarios{tracks} to {out}")
         for path, (sid, city, tid, traj, prob) in zip(json_paths, scenarios):
-            write_scenario_json(path, sid, city, {tid: (traj, prob)})
+            agents = dict(zip(tid, ((t, prob) for t in traj))) if worlds else {tid: (traj, prob)}
+            write_scenario_json(path, sid, city, agents)
+
+
+def _rows(scenarios: list[tuple[str, str, Any, np.ndarray, np.ndarray]], worlds: bool
+          ) -> Iterator[tuple[str, str, np.ndarray, np.ndarray]]:
+    """``(scenario_id, track_id, traj [K, F, 2], prob [K])`` per track of the entries."""
+    for sid, _, tid, traj, prob in scenarios:
+        if worlds:
+            for track_id, track in zip(tid, traj):
+                yield sid, track_id, track, prob
+        else:
+            yield sid, tid, traj, prob
 
 
 def _report_fallbacks(scenarios: list[tuple]) -> list[tuple[str, str, str, np.ndarray, np.ndarray]]:
