@@ -396,7 +396,7 @@ class ProInModule(LightningModule):
         if self.multi_agent:
             rows = merge_rows(rows, self.test_world_report.gathered_rows())
             self.test_world_report.reset()
-            extra = {"extra_columns": world_columns(), "int_columns": count_columns()}
+            extra = {"extra_columns": world_columns(), "int_columns": count_columns(), "worlds": True}
         if self.trainer.is_global_zero:
             loaders = self.trainer.test_dataloaders
             loader = loaders[0] if isinstance(loaders, (list, tuple)) else loaders

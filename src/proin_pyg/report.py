@@ -162,13 +162,15 @@ def extremes(rows: Sequence[Sequence[Any]], num: int) -> tuple[list[str], list[s
 
 
 def plot_extremes(model: torch.nn.Module, loader: Any, rows: Sequence[Sequence[Any]], num: int,
-                  out_dir: Path, device: torch.device, trainer: Any = None) -> list[Path]:
+                  out_dir: Path, device: torch.device, trainer: Any = None, worlds: bool = False
+                  ) -> list[Path]:
     """Plot the worst and best scenes of ``rows`` from ``loader``'s dataset; returns the PNGs.
 
     The scenes are looked up by scenario id in the dataset (``scenario_ids``), collated with the
     loader's ``collate_fn`` and run through ``model`` once. With a ``trainer`` the figures also go
     to its TensorBoard loggers (tags ``test_worst_scene/<i>``, ``test_worst_attention/<i>``,
-    ``test_best_scene/<i>``, ...).
+    ``test_best_scene/<i>``, ...). ``worlds``: draw the multi-agent worlds
+    (:func:`proin_pyg.viz.draw.plot_worlds`).
     """
     from proin_pyg.viz import log_figures, network_outputs, plot_scene_outputs, scene_outputs
 
@@ -183,7 +185,7 @@ def plot_extremes(model: torch.nn.Module, loader: Any, rows: Sequence[Sequence[A
     if not wanted:
         return []
     batch = loader.collate_fn([dataset[where[sid]] for _, _, sid in wanted]).to(device)
-    items = scene_outputs(batch, network_outputs(model, batch), len(wanted))
+    items = scene_outputs(batch, network_outputs(model, batch), len(wanted), worlds=worlds)
     col = columns().index(RANK_BY)
     value = {row[0]: row[col] for row in rows}
     paths = []
@@ -249,14 +251,16 @@ def write_metrics(payload: dict[str, Any], folder: Path) -> Path:
 
 def write_scenarios(rows: Sequence[Sequence[Any]], folder: Path, model: torch.nn.Module, loader: Any,
                     num_plots: int, device: torch.device, trainer: Any = None,
-                    extra_columns: Sequence[str] = (), int_columns: Collection[str] = ()) -> None:
+                    extra_columns: Sequence[str] = (), int_columns: Collection[str] = (),
+                    worlds: bool = False) -> None:
     """``test_per_scenario.csv`` (:func:`write_csv`) and the plots of the worst and best scenes
-    (:func:`plot_extremes`); a plotting failure is a warning, never a failed test run."""
+    (:func:`plot_extremes`, ``worlds``: of the multi-agent worlds); a plotting failure is a
+    warning, never a failed test run."""
     folder = Path(folder)
     path = write_csv(rows, folder / CSV_NAME, extra_columns, int_columns)
     print(f"per-scenario results written to {path}")
     try:
-        paths = plot_extremes(model, loader, rows, num_plots, folder / PLOT_DIR, device, trainer)
+        paths = plot_extremes(model, loader, rows, num_plots, folder / PLOT_DIR, device, trainer, worlds)
     except Exception as err:  # the metrics are written; plots must not fail the run
         warnings.warn(f"plotting the worst and best test scenes failed: {type(err).__name__}: {err}")
         return
@@ -267,7 +271,8 @@ def write_scenarios(rows: Sequence[Sequence[Any]], folder: Path, model: torch.nn
 def write_test_results(folder: Path, values: dict[str, Any], counts: dict[str, int], fde: Tensor,
                        hit: Tensor, rows: Sequence[Sequence[Any]], model: torch.nn.Module, loader: Any,
                        num_plots: int, device: torch.device, trainer: Any = None,
-                       extra_columns: Sequence[str] = (), int_columns: Collection[str] = ()) -> None:
+                       extra_columns: Sequence[str] = (), int_columns: Collection[str] = (),
+                       worlds: bool = False) -> None:
     """Print Table III (per-branch FDE / hit rate), write ``test_metrics.json`` (the metric
     ``values``, ``counts``, the branches' FDE and hit rate) and :func:`write_scenarios` (with
     ``extra_columns`` after the focal ones: the multi-agent ones of :mod:`proin_pyg.report_worlds`)."""
@@ -275,4 +280,5 @@ def write_test_results(folder: Path, values: dict[str, Any], counts: dict[str, i
     write_metrics({**{k: float(v) for k, v in values.items()}, "ground_truth": True, **counts,
                    "branch_fde": fde.reshape(-1).tolist(), "branch_hit_rate": hit.reshape(-1).tolist()},
                   folder)
-    write_scenarios(rows, folder, model, loader, num_plots, device, trainer, extra_columns, int_columns)
+    write_scenarios(rows, folder, model, loader, num_plots, device, trainer, extra_columns, int_columns,
+                    worlds)

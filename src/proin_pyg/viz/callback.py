@@ -24,7 +24,8 @@ __all__ = ["PlotCallback"]
 
 class PlotCallback(pl.Callback):
     """Every ``every_n_epochs`` validation epochs, plot the focal predictions (head 0) of the
-    first ``num_scenes`` scenes of the first validation batch.
+    first ``num_scenes`` scenes of the first validation batch (a multi-agent module,
+    ``multi_agent=True``: the worlds of every scored agent, :func:`proin_pyg.viz.draw.plot_worlds`).
 
     PNGs go to ``out_dir`` (default ``<logger.log_dir>/plots``) as
     ``epoch<E>_<scenario>.png`` (+ ``..._attention.png`` when the model returns attention);
@@ -71,7 +72,8 @@ class PlotCallback(pl.Callback):
         out = network_outputs(pl_module.model, batch)
         out_dir = self._dir(trainer)
         epoch = trainer.current_epoch
-        for i, item in enumerate(scene_outputs(batch, out, self.num_scenes)):
+        worlds = bool(getattr(pl_module, "multi_agent", False))  # multi-agent: the worlds' plot
+        for i, item in enumerate(scene_outputs(batch, out, self.num_scenes, worlds=worlds)):
             sid = plain_name(_scenario_id(item["data"]) or str(i))
             name = f"epoch{epoch:03d}_{sid}"
             figs = plot_scene_outputs(item, out_dir / f"{name}.png",

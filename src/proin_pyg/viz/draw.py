@@ -58,6 +58,9 @@ LEGEND_ROW_INCHES = 0.2  #: height of one legend row (the legend strip is under 
 TITLE_INCHES = 0.45  #: height above the panels for the titles
 COLORBAR_INCHES = 0.9  #: width of the colour-bar strip right of the panels
 ATTENTION_LABEL = "share of the focal agent's attention (%)"
+#: multi-agent worlds (:func:`plot_worlds`): one colour per world, by rank of probability
+WORLD_COLORS = ("#2ca02c", "#ff7f0e", "#9467bd", "#17becf", "#e377c2", "#8c564b",
+                "#bcbd22", "#1f77b4", "#7f7f7f", "#d62728")
 COLORBAR_AXES = "attention colour bar"  #: label of the colour bar's axes
 
 
@@ -440,3 +443,79 @@ def plot_scene_files(scenes: Sequence[Any], trajs: Sequence[Any], probs: Sequenc
         fig.clear()
         paths.append(path)
     return paths
+
+
+def world_order(prob: Any) -> np.ndarray:
+    """long [K]: the worlds by descending probability, ties in index order (the metrics' order)."""
+    return np.argsort(-_np(prob).astype(np.float64).reshape(-1), kind="stable")
+
+
+def _world_legend_rows(data: Any, prob: np.ndarray, order: np.ndarray, columns: int) -> list[list[Line2D]]:
+    """The scene's elements, then one entry per world (most probable first) named with its
+    rank, index and probability."""
+    rows = _legend_rows(data, None, False, columns)
+    worlds = [Line2D([], [], color=WORLD_COLORS[r % len(WORLD_COLORS)], lw=1.6, marker="o", ms=4.5,
+                     label=f"world {r + 1} (mode {k}), p = {prob[k]:.2f}") for r, k in enumerate(order)]
+    blank = Line2D([], [], alpha=0.0, label=" ")
+    rows += [worlds[i:i + columns] + [blank] * max(0, columns - len(worlds[i:i + columns]))
+             for i in range(0, len(worlds), columns)]
+    return rows
+
+
+def plot_worlds(data: Any, traj: Any, prob: Any, path: Optional[str | os.PathLike] = None,
+                title: Optional[str] = None, extent: Optional[float] = None) -> Figure:
+    """Plot the K worlds of a multi-agent forecast; returns the ``Figure`` (PNG at ``path``).
+
+    World k is mode k of every scored agent (SCORED_TRACK and FOCAL_TRACK, ``is_scored``, and the
+    focal agent): all their trajectories of world k are drawn in one colour, ``WORLD_COLORS[r]``
+    for the world of rank r by probability (:func:`world_order`; the most probable drawn on
+    top), over the lanes, the histories and the ground truth (dashed). The legend names each
+    world with its rank, mode index and probability. Same size and palette as :func:`plot_scene`.
+
+    Args:
+        data: a single-scene ``HeteroData`` per ``docs/schema.md``.
+        traj: ``[N, K, F, 2]`` scene-frame forecasts of the scene's agents.
+        prob: ``[K]`` world probabilities (e.g. :func:`proin_pyg.worlds.world_probabilities`).
+        extent: half-width of the view in metres (default: fit every scored agent, >= 30 m).
+    """
+    t = _np(traj).astype(np.float64)
+    p = _np(prob).astype(np.float64).reshape(-1)
+    if t.ndim != 4 or p.shape != (t.shape[1],):
+        raise ValueError(f"plot_worlds needs traj [N, K, F, 2] and prob [K], got {t.shape} and {p.shape}")
+    order = world_order(p)
+    rows = _world_legend_rows(data, p, order, 3)
+    fig, (ax,), _ = _figure(1, False, len(rows))
+    focal = _focal_index(data)
+    agent = data["agent"]
+    scored = _np(agent.is_scored).astype(bool) if "is_scored" in agent else np.zeros(t.shape[0], bool)
+    scored = scored.copy()
+    scored[focal] = True
+    _draw_lanes(ax, data)
+    pts = _draw_agents(ax, data, focal)
+    for r in reversed(range(len(order))):  # the most probable drawn last, on top
+        color = WORLD_COLORS[r % len(WORLD_COLORS)]
+        for i in np.flatnonzero(scored):
+            w = t[i, order[r]]
+            ax.plot(w[:, 0], w[:, 1], color=color, lw=1.4 if r == 0 else 1.0,
+                    zorder=6 + 0.01 * (len(order) - r))
+            ax.plot(w[-1, 0], w[-1, 1], "o", color=color, ms=3.5, mec="white", mew=0.5, zorder=7)
+    pts.append(t[scored].reshape(-1, 2))
+    hist = agent_histories(agent.x, agent.pos)[scored].reshape(-1, 2)
+    pts.append(hist[~np.isnan(hist[:, 0])])
+    if "y" in agent and "y_valid" in agent:
+        pts.append(_np(agent.y)[scored][_np(agent.y_valid).astype(bool)[scored]])
+    pts_all = np.concatenate([q[np.isfinite(q).all(axis=1)] for q in pts if q.size]
+                             or [np.zeros((1, 2))])
+    lo, hi = pts_all.min(0), pts_all.max(0)
+    centre = (lo + hi) / 2
+    half = extent if extent is not None else max(30.0, float((hi - lo).max()) / 2 + 10.0)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    _scale_bar(ax, half)
+    ax.set_title(_default_title(data) if title is None else title, fontsize=11)
+    _finish(fig, rows, None, None)
+    _save(fig, path)
+    return fig

@@ -16,7 +16,8 @@ import torch
 from matplotlib.figure import Figure
 
 from proin_pyg.viz.draw import (ATTENTION_LABEL, STAGES, _attention_norm, _focal_index, lane_attention,
-                                plot_attention_stages, plot_scene)
+                                plot_attention_stages, plot_scene, plot_worlds)
+from proin_pyg.worlds import scored_agents
 
 
 def _field(out: Any, name: str) -> Any:
@@ -25,7 +26,8 @@ def _field(out: Any, name: str) -> Any:
     return getattr(out, name, None)
 
 
-def scene_outputs(batch: Any, out: Any, num_scenes: int, head: int = 0) -> list[dict[str, Any]]:
+def scene_outputs(batch: Any, out: Any, num_scenes: int, head: int = 0, worlds: bool = False
+                  ) -> list[dict[str, Any]]:
     """Split a batched network output into per-scene plotting inputs.
 
     ``out.traj [H, N, K, F, 2]``, ``out.prob [H, N, K]``, optional ``out.attention`` (stage ->
@@ -33,6 +35,10 @@ def scene_outputs(batch: Any, out: Any, num_scenes: int, head: int = 0) -> list[
     ``{'data', 'traj' [K, F, 2] focal, 'prob' [K], 'attention': {stage: [L]}}``; attention (stages
     ``m2a_e``, ``m2a_s``, ``m2a_m`` only, i.e. decoder 0; others are ignored) uses the last layer,
     target = the focal agent (M2A_e/M2A_s) or its most probable mode node (M2A_m).
+
+    With ``worlds`` (a multi-agent module) each item also holds ``'worlds': (traj [n, K, F, 2] of
+    the scene's agents, prob [K] world probabilities: the scored agents' mean, as the metrics)``,
+    which :func:`plot_scene_outputs` draws with :func:`proin_pyg.viz.draw.plot_worlds`.
     """
     traj, prob = _field(out, "traj")[head].detach(), _field(out, "prob")[head].detach()
     attention = _field(out, "attention") or {}
@@ -52,8 +58,12 @@ def scene_outputs(batch: Any, out: Any, num_scenes: int, head: int = 0) -> list[
             target = focal * k + best if stage == "m2a_m" else focal
             full = lane_attention(edge_index.cpu(), weights.cpu(), target, int(lane_ptr[-1]))
             att[stage] = full[l0:int(lane_ptr[b + 1])]
-        scenes.append({"data": data, "traj": traj[focal].cpu(), "prob": prob[focal].cpu(),
-                       "attention": att})
+        item = {"data": data, "traj": traj[focal].cpu(), "prob": prob[focal].cpu(), "attention": att}
+        if worlds:
+            a1 = int(agent_ptr[b + 1])
+            scored = scored_agents(data["agent"]).cpu()
+            item["worlds"] = (traj[a0:a1].cpu(), prob[a0:a1].cpu()[scored].mean(dim=0))
+        scenes.append(item)
     return scenes
 
 
@@ -68,14 +78,18 @@ def plot_scene_outputs(item: Mapping[str, Any], path: Optional[str | os.PathLike
                        title: Optional[str] = None) -> dict[str, Figure]:
     """The plots of one :func:`scene_outputs` item: ``'scene'`` (forecasts, with the lanes of the
     last M2A stage's attention emphasised) and, when the item has attention, ``'attention'``
-    (the Fig. 4 panels, same colours). Writes the PNGs whose paths are given."""
+    (the Fig. 4 panels, same colours). Writes the PNGs whose paths are given. An item with
+    ``'worlds'`` gets the multi-agent scene plot (:func:`proin_pyg.viz.draw.plot_worlds`) instead."""
     att = item.get("attention") or {}
     stage = next(((name, label) for name, label in SCENE_ATTENTION if name in att), None)
     norm = _attention_norm(list(att.values())) if att else None  # the panels' scale
-    figs = {"scene": plot_scene(item["data"], item["traj"], item["prob"], path,
-                                attention=None if stage is None else att[stage[0]], title=title,
-                                attention_label=stage[1] if stage else ATTENTION_LABEL,
-                                attention_norm=norm)}
+    if "worlds" in item:
+        figs = {"scene": plot_worlds(item["data"], *item["worlds"], path, title=title)}
+    else:
+        figs = {"scene": plot_scene(item["data"], item["traj"], item["prob"], path,
+                                    attention=None if stage is None else att[stage[0]], title=title,
+                                    attention_label=stage[1] if stage else ATTENTION_LABEL,
+                                    attention_norm=norm)}
     if att:
         figs["attention"] = plot_attention_stages(item["data"], att, attention_path, item["traj"],
                                                   item["prob"], title=title)
