@@ -203,3 +203,19 @@ def test_multi_agent_overlay_gives_the_joint_decoder_world_loss_and_scored_scene
         ("av2", "runs/av2_multi/submission/proin_av2_multi.parquet")]
     monitors = [c.monitor for c in cli.trainer.callbacks if type(c).__name__ == "ModelCheckpoint"]
     assert monitors == ["val_avgBrierMinFDE_6", None]
+
+
+def test_multi_agent_demo_overlay_gives_the_joint_decoder_on_generated_av2(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from proin_pyg.losses import WorldLoss
+
+    cli = build(monkeypatch, tmp_path, "-c", str(CONF / "demo.yaml"), "-c", str(CONF / "demo_multi.yaml"))
+    assert cli.model.model.init_args["joint_worlds"] is True and cli.model.multi_agent is True
+    assert isinstance(cli.model.loss, WorldLoss)
+    assert cli.datamodule.format == "av2" and cli.datamodule.hparams.root == "data/synthetic/av2_multi"
+    assert cli.datamodule.extra_dataset_kwargs == {"keep_scored": True, "scored_margin": 50.0}
+    assert {k: cli.model.model.init_args[k] for k in AV2} == AV2
+    writer = [c for c in cli.trainer.callbacks if type(c).__name__ == "SubmissionWriter"]
+    assert [(w.format, w.output) for w in writer] == [
+        ("av2", "runs/demo_multi/submission/demo_multi.parquet")]
+    assert cli.trainer.default_root_dir.endswith("runs/demo_multi")
