@@ -64,7 +64,8 @@ def test_resume_with_workers_equals_uninterrupted(generated_root: Path, tmp_path
 
 
 class _WorseningValidation(pl.LightningModule):
-    """A tiny model whose val_brier_minFDE_6 gets worse every epoch (the best stays epoch 0)."""
+    """A tiny model whose val_brier_minFDE_6 (and the multi-agent configs' monitor,
+    val_avgBrierMinFDE_6) gets worse every epoch (the best stays epoch 0)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -75,6 +76,7 @@ class _WorseningValidation(pl.LightningModule):
 
     def validation_step(self, batch, _):  # noqa: ANN001, ANN201
         self.log("val_brier_minFDE_6", float(self.current_epoch))
+        self.log("val_avgBrierMinFDE_6", float(self.current_epoch))
 
     def configure_optimizers(self):  # noqa: ANN201
         return torch.optim.SGD(self.parameters(), lr=0.1)
