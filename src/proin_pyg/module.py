@@ -27,6 +27,7 @@ from proin_pyg.finite_inputs import non_finite_inputs, sanitize_inputs
 # the forecast helpers lived here: re-exported for ``from proin_pyg.module import ...``
 from proin_pyg.forecasts import (constant_velocity_fallback, focal_forecasts, focal_predictions,  # noqa: F401
                                  focal_scenes)
+from proin_pyg.forecasts_worlds import world_forecasts
 from proin_pyg.losses import ProInLoss
 from proin_pyg.metrics import BranchStats, forecasting_metric_collection, non_finite_forecasts
 from proin_pyg.network_fit import DATA_FIXED_ARGS, network_mismatches
@@ -401,7 +402,7 @@ class ProInModule(LightningModule):
         if self.multi_agent:
             rows = merge_rows(rows, self.test_world_report.gathered_rows())
             self.test_world_report.reset()
-            extra = {"extra_columns": world_columns(), "int_columns": count_columns()}
+            extra = {"extra_columns": world_columns(), "int_columns": count_columns(), "worlds": True}
         if self.trainer.is_global_zero:
             loaders = self.trainer.test_dataloaders
             loader = loaders[0] if isinstance(loaders, (list, tuple)) else loaders
@@ -414,7 +415,10 @@ class ProInModule(LightningModule):
         return Path(self.metrics_dir or (self.logger.log_dir if self.logger and self.logger.log_dir else "."))
 
     def predict_step(self, batch: HeteroData, batch_idx: int) -> dict[str, Any]:
-        """Focal-agent forecasts in the city frame: one entry per scene of the batch."""
+        """Focal-agent forecasts in the city frame: one entry per scene of the batch; with
+        ``multi_agent`` every scored agent's worlds (:func:`proin_pyg.forecasts_worlds.world_forecasts`)."""
+        if self.multi_agent:
+            return world_forecasts(batch, *self.predict_modes(batch))
         return focal_forecasts(batch, *self.predict_modes(batch))
 
 
