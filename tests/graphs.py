@@ -6,7 +6,8 @@ are built exactly as the transforms describe (dynamic range, 100 m, 7 m, repeate
 """
 from __future__ import annotations
 
-from typing import Sequence
+import contextlib
+from typing import Iterator, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -221,3 +222,15 @@ def _cpu_runs_bf16_lstm() -> bool:
 
 needs_cpu_bf16_lstm = pytest.mark.skipif(not _cpu_runs_bf16_lstm(),
                                          reason="this CPU's oneDNN has no bfloat16 LSTM (no AVX-512)")
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """Run the block on one intra-op thread (sums in one order: bit-exact fingerprints and recorded
+    trainings), restoring the thread count after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)

@@ -11,6 +11,7 @@ import pytest
 import torch
 from torch_geometric.loader import DataLoader
 
+from graphs import one_thread
 from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.data.generated import GeneratedDataModule
 from proin_pyg.losses import WorldLoss
@@ -43,6 +44,11 @@ def test_joint_decoder_beats_the_constant_velocity_world_on_generated_av2(tmp_pa
                              test_split="val", dataset_kwargs={"keep_scored": True})
     dm.prepare_data()
     dm.setup("fit")
+    with one_thread():  # the measured run below: one thread (two sum in another order)
+        _train_and_compare(dm)
+
+
+def _train_and_compare(dm: GeneratedDataModule) -> None:
     torch.manual_seed(0)
     net = ProIn(**dm.network_args(), hidden=16, joint_worlds=True, zero_init_residual=True)
     module = ProInModule(net, loss=WorldLoss(), multi_agent=True)

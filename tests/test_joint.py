@@ -18,7 +18,7 @@ import pytest
 import torch
 from torch_geometric.data import Batch
 
-from graphs import random_scene
+from graphs import random_scene, one_thread
 from proin_pyg.data.av2 import build_av2_scene
 from proin_pyg.data.datasets import Argoverse2Dataset
 from proin_pyg.losses import WorldLoss
@@ -60,7 +60,7 @@ def test_single_agent_network_is_bit_equal_to_the_one_before_the_joint_decoder(
     assert _sha(*state.values()) == weights
     batch = Batch.from_data_list([random_scene(n, lanes, dilations=dilations, seed=s)
                                   for n, lanes, s in scenes])
-    with torch.no_grad():
+    with torch.no_grad(), one_thread():  # recorded at one thread: two sum in another order
         out = net(batch)
     assert hashlib.sha256(out.traj.numpy().tobytes() + out.logits.numpy().tobytes()).hexdigest() == outputs
 
