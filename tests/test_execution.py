@@ -251,7 +251,11 @@ def test_an_old_checkpoint_resumes_training_from_the_command_line(generated_root
     new = torch.load(tmp_path / "runs" / "demo" / "checkpoints" / "last.ckpt", weights_only=True)
     assert new["epoch"] == old["epoch"] + 1 and new["global_step"] > old["global_step"]
     assert new["state_dict"].keys() == old["state_dict"].keys()
-    assert new["proin_network"]["init_args"] == {k: v for k, v in old["proin_network"]["init_args"].items()
-                                                 if k not in OLD_EXECUTION}
+    kept = {k: v for k, v in old["proin_network"]["init_args"].items() if k not in OLD_EXECUTION}
+    added = {k: v for k, v in new["proin_network"]["init_args"].items() if k not in kept}
+    assert {k: new["proin_network"]["init_args"][k] for k in kept} == kept
+    # arguments added since that commit (the joint decoder's) at their defaults
+    defaults = {k: p.default for k, p in inspect.signature(ProIn.__init__).parameters.items()}
+    assert added == {k: defaults[k] for k in added} and set(added) <= {"joint_worlds", "world_layers"}
     changed = [k for k in old["state_dict"] if not torch.equal(old["state_dict"][k], new["state_dict"][k])]
     assert changed  # it trained on from the old weights
