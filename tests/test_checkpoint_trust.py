@@ -76,6 +76,33 @@ def test_a_subcommand_as_network_class_is_refused(cli_ckpt: Path, tmp_path: Path
     assert not (tmp_path / "synth").exists()
 
 
+@pytest.mark.parametrize("layer", ["proin_pyg.files.atomic_write_text", "os.system", "torch.nn.Linear"])
+def test_an_interaction_layer_that_is_not_registered_is_refused(cli_ckpt: Path, tmp_path: Path,
+                                                                layer: str) -> None:
+    """``interaction_layer`` is a class path the network imports and calls: from a checkpoint only a
+    registered layer (InteractionConv, or one registered with register_interaction_layer)."""
+    def edit(ckpt):
+        ckpt["proin_network"]["init_args"]["interaction_layer"] = layer
+    path = edited(cli_ckpt, tmp_path, "layer.ckpt", edit)
+    with pytest.raises(CheckpointError, match="not a registered layer") as err:
+        ProInModule.load(path)
+    assert "interaction_layer" in one_line(err, path)
+
+
+def test_a_registered_interaction_layer_loads(cli_ckpt: Path, tmp_path: Path) -> None:
+    def edit_default(ckpt):
+        ckpt["proin_network"]["init_args"]["interaction_layer"] = "proin_pyg.nn.interaction.InteractionConv"
+    module = ProInModule.load(edited(cli_ckpt, tmp_path, "default.ckpt", edit_default))
+    assert type(module.model.m2a_e.layers[0]).__name__.endswith("InteractionConv")
+
+
+def test_a_config_class_path_that_is_not_a_module_is_not_called() -> None:
+    from proin_pyg.nn.interaction import layer_factory
+
+    with pytest.raises(ValueError, match="not a torch.nn.Module class"):
+        layer_factory("proin_pyg.files.atomic_write_text")
+
+
 @pytest.mark.parametrize("class_path", ["proin_pyg.nn.LaneConv", "torch.nn.Linear", "proin_pyg.nn.proin.nn.Linear",
                                         "os.system"])
 def test_modules_that_are_not_registered_networks_are_refused(cli_ckpt: Path, tmp_path: Path,

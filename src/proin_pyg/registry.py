@@ -10,7 +10,9 @@ keeps pickled objects out, but a checkpoint still *names* things: the network cl
   under the name ``on_save_checkpoint`` writes (``module.qualname``) and the configs' short one;
 * :data:`MODULES`: the LightningModule classes its hyper-parameters may name;
 * constructor arguments that the class's signature names, each a plain value (None, bool, int,
-  float, str, or lists / str-keyed dicts of those) and never a nested ``class_path``.
+  float, str, or lists / str-keyed dicts of those) and never a nested ``class_path``;
+* :data:`LAYERS`: the interaction layers a network's ``interaction_layer`` may name (a class path
+  is imported and called: only registered ``torch.nn.Module`` classes).
 
 Anything else is a :class:`~proin_pyg.checkpoint_files.CheckpointError` naming the file and the entry,
 raised before any class is called. A network of your own is added with :func:`register_network`
@@ -28,6 +30,7 @@ import torch
 from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.checkpoint_files import CheckpointError
 from proin_pyg.execution import split_network_args
+from proin_pyg.nn.interaction import InteractionConv
 from proin_pyg.nn.proin import ProIn
 
 #: class path -> network class that a checkpoint may build
@@ -38,6 +41,12 @@ MODULES: frozenset[str] = frozenset({"proin_pyg.module.ProInModule"})
 
 #: the only ``_instantiator`` Lightning may import from a checkpoint's hyper-parameters
 INSTANTIATORS: frozenset[str] = frozenset({"lightning.pytorch.cli.instantiate_module"})
+
+#: class path -> interaction layer class that a checkpoint's ``interaction_layer`` may name
+LAYERS: dict[str, type[torch.nn.Module]] = {}
+
+#: network arguments whose string value is a class path, and the registry it must be found in
+CLASS_PATH_ARGS: dict[str, dict[str, type[torch.nn.Module]]] = {"interaction_layer": LAYERS}
 
 #: arguments of a network that choose how it runs, not its weights (the config may change them)
 RUNTIME_ARGS: dict[type[torch.nn.Module], frozenset[str]] = {}
@@ -60,6 +69,17 @@ def register_network(cls: type[torch.nn.Module], *aliases: str, runtime: tuple[s
     RUNTIME_ARGS[cls] = frozenset(runtime)
 
 
+def register_interaction_layer(cls: type[torch.nn.Module], *aliases: str) -> None:
+    """Let checkpoints name ``cls`` as their network's ``interaction_layer`` (under
+    ``module.qualname`` and ``aliases``): import the module that defines your layer and call this
+    before loading a checkpoint trained with it."""
+    if not (isinstance(cls, type) and issubclass(cls, torch.nn.Module)):
+        raise TypeError(f"only torch.nn.Module subclasses can be registered as layers, not {cls!r}")
+    for name in (f"{cls.__module__}.{cls.__qualname__}", *aliases):
+        LAYERS[name] = cls
+
+
+register_interaction_layer(InteractionConv, "proin_pyg.nn.InteractionConv")
 register_network(ProIn, "proin_pyg.nn.ProIn", runtime=("return_attention",))
 register_network(ConstantVelocity)
 
@@ -135,6 +155,11 @@ def init_args_problem(cls: type, init_args: Mapping[str, Any], where: str,
         problem = plain_value_problem(value, f"{where}.{key}")
         if problem:
             return problem
+        known = CLASS_PATH_ARGS.get(key)
+        if known is not None and value is not None and value not in known:
+            return (f"{where}.{key} names {str(value)[:120]!r}, not a registered layer (known: "
+                    f"{', '.join(sorted(known))}; a layer of your own: proin_pyg.registry."
+                    "register_interaction_layer before loading)")
     return None
 
 

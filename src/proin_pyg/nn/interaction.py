@@ -200,8 +200,10 @@ def layer_options(conv: Callable[..., nn.Module], options: dict[str, Any]) -> di
 
 
 def layer_factory(spec: Union[str, Callable[..., nn.Module], None]) -> Callable[..., nn.Module]:
-    """The layer factory named by ``spec``: :class:`InteractionConv` for ``None``, the object at a
-    class path (``"package.module.Name"``), or ``spec`` itself when it is callable."""
+    """The layer factory named by ``spec``: :class:`InteractionConv` for ``None``, the
+    ``torch.nn.Module`` class at a class path (``"package.module.Name"``; nothing else at a path is
+    called), or ``spec`` itself when it is callable (code, not a file). A checkpoint's class path is
+    checked against :data:`proin_pyg.registry.LAYERS` before it gets here."""
     if spec is None:
         return InteractionConv
     if callable(spec):
@@ -213,8 +215,8 @@ def layer_factory(spec: Union[str, Callable[..., nn.Module], None]) -> Callable[
         found = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError) as err:
         raise ValueError(f"interaction layer {spec!r} cannot be imported: {err}") from err
-    if not callable(found):
-        raise ValueError(f"interaction layer {spec!r} is not a class or function")
+    if not (isinstance(found, type) and issubclass(found, nn.Module)):  # before anything calls it
+        raise ValueError(f"interaction layer {spec!r} is not a torch.nn.Module class")
     return found
 
 
