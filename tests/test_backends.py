@@ -185,6 +185,6 @@ def test_interaction_block_passes_a_factory_the_options_it_names():
     assert type(default.layers[0]) is InteractionConv and default.layers[0].checkpoint
     assert default.layers[0].zero_init
     for bad, match in (("MeanConv", "class path"), ("extra_layers.NoSuchConv", "cannot be imported"),
-                       ("extra_layers.torch", "not a class")):
+                       ("extra_layers.torch", "not a torch.nn.Module class")):
         with pytest.raises(ValueError, match=match):
             ProIn(hidden=8, interaction_layer=bad)
