@@ -290,6 +290,11 @@ class ProInLoss(nn.Module):
             "reg_a": allocation_loss(traj, y, y_valid, self.zeta, self.varsigma),
             "reg_e": endpoint_loss(traj, y, y_valid, best),
         }
+        return self.total(out, stage)
+
+    def total(self, out: dict[str, Tensor], stage: int) -> dict[str, Tensor]:
+        """``out`` with ``reg`` (eq:L_1 in stage 1: reg_l1; eq:reg_s2 in stage 2: reg_l1 + α reg_a +
+        β reg_e) and ``loss`` = cls + reg added."""
         reg = out["reg_l1"]
         if stage == 2:
             reg = reg + self.alpha * out["reg_a"] + self.beta * out["reg_e"]
@@ -394,9 +399,4 @@ class WorldLoss(ProInLoss):
             "reg_a": _weighted_allocation(traj, y, y_valid, w),
             "reg_e": endpoint_loss(traj, y, y_valid, best),
         }
-        reg = out["reg_l1"]
-        if stage == 2:
-            reg = reg + self.alpha * out["reg_a"] + self.beta * out["reg_e"]
-        out["reg"] = reg
-        out["loss"] = out["cls"] + reg
-        return out
+        return self.total(out, stage)
