@@ -118,13 +118,20 @@ class Decoder(nn.Module):
         if self.m2a_m is not None:
             modes, weights = self.m2a_m(lane, modes, l2m_index, l2m_attr, return_attention, copies)
         traj = self.traj(modes, pos)
+        logits = self.score(*self.score_inputs(traj, pos, modes))
+        return traj, logits, weights
+
+    def score_inputs(self, traj: Tensor, pos: Tensor, modes: Tensor) -> tuple[Tensor, Tensor]:
+        """The score head's inputs, detached as ``detach_scores`` says.
+
+        Shapes: traj [N, K, F, 2], pos [N, 2], modes [N*K, H] -> offsets [N, K, F, 2], modes.
+        """
         offsets = traj - pos[:, None, None]
         if self.detach_scores != "none":
             offsets = offsets.detach()
         if self.detach_scores == "all":
             modes = modes.detach()
-        logits = self.score(offsets, modes)
-        return traj, logits, weights
+        return offsets, modes
 
 
 def mode_softmax(logits: Tensor) -> Tensor:

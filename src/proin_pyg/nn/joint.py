@@ -108,11 +108,7 @@ class JointDecoder(Decoder):
             modes, weights = self.m2a_m(lane, modes, l2m_index, l2m_attr, return_attention, copies)
         modes, _ = self.w2w(modes, modes, world.edge_index, world.edge_attr)
         traj = self.traj(modes, pos)
-        offsets = traj - pos[:, None, None]
-        if self.detach_scores != "none":
-            offsets = offsets.detach()
-        if self.detach_scores == "all":
-            modes = modes.detach()
+        offsets, modes = self.score_inputs(traj, pos, modes)
         n, k = offsets.shape[:2]
         pooled_off = scene_mean(offsets, world.scene, world.scored, world.num_scenes)  # [B, K, F, 2]
         pooled_modes = scene_mean(modes.view(n, k, -1), world.scene, world.scored, world.num_scenes)

@@ -187,6 +187,20 @@ def _draw_predictions(ax: Axes, traj: np.ndarray, prob: np.ndarray, focal: bool)
                         fontsize=8, color="#1b5e20", zorder=10)
 
 
+def _frame(ax: Any, pts: np.ndarray, extent: Optional[float], margin: float) -> float:
+    """Square, equal-aspect axes without ticks around ``pts`` [P, 2] (half width ``extent``, or the
+    points' half span + ``margin``, at least 30 m); returns the half width."""
+    lo, hi = pts.min(0), pts.max(0)
+    centre = (lo + hi) / 2
+    half = extent if extent is not None else max(30.0, float((hi - lo).max()) / 2 + margin)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return half
+
+
 def _scale_bar(ax: Axes, half: float) -> None:
     """A bar of a round length (about a fifth of the view) in the lower right corner."""
     target = 2 * half / 5
@@ -211,15 +225,8 @@ def draw_scene(ax: Axes, data: Any, traj: Any = None, prob: Any = None, attentio
         for i in rows:
             _draw_predictions(ax, t[i], p[i], focal=i == focal_row)
         pts.append(t[focal_row].reshape(-1, 2))
-    pts_all = np.concatenate([q for q in pts if q.size] or [np.zeros((1, 2))], axis=0)
-    lo, hi = pts_all.min(0), pts_all.max(0)
-    centre = (lo + hi) / 2
-    half = extent if extent is not None else max(30.0, float((hi - lo).max()) / 2 + 15.0)
-    ax.set_xlim(centre[0] - half, centre[0] + half)
-    ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
+    half = _frame(ax, np.concatenate([q for q in pts if q.size] or [np.zeros((1, 2))], axis=0),
+                  extent, 15.0)
     _scale_bar(ax, half)
 
 
@@ -504,16 +511,8 @@ def plot_worlds(data: Any, traj: Any, prob: Any, path: Optional[str | os.PathLik
     pts.append(hist[~np.isnan(hist[:, 0])])
     if "y" in agent and "y_valid" in agent:
         pts.append(_np(agent.y)[scored][_np(agent.y_valid).astype(bool)[scored]])
-    pts_all = np.concatenate([q[np.isfinite(q).all(axis=1)] for q in pts if q.size]
-                             or [np.zeros((1, 2))])
-    lo, hi = pts_all.min(0), pts_all.max(0)
-    centre = (lo + hi) / 2
-    half = extent if extent is not None else max(30.0, float((hi - lo).max()) / 2 + 10.0)
-    ax.set_xlim(centre[0] - half, centre[0] + half)
-    ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
+    half = _frame(ax, np.concatenate([q[np.isfinite(q).all(axis=1)] for q in pts if q.size]
+                                     or [np.zeros((1, 2))]), extent, 10.0)
     _scale_bar(ax, half)
     ax.set_title(_default_title(data) if title is None else title, fontsize=11)
     _finish(fig, rows, None, None)
