@@ -177,12 +177,12 @@ def test_interaction_block_passes_a_factory_the_options_it_names():
         return InteractionConv(src, dst, hidden, **options)
 
     InteractionBlock(2, 8, 12, hidden=4, conv=sizes_only)
-    block = InteractionBlock(1, 8, 12, hidden=4, checkpoint=True, chunk_edges=7, conv=everything)
+    block = InteractionBlock(1, 8, 12, hidden=4, recompute=True, chunk_edges=7, conv=everything)
     assert seen == [("sizes_only", 8, 12, 4)] * 2 + [
-        ("everything", ["checkpoint", "chunk_edges", "edge_dim", "norm", "num_groups", "zero_init"])]
-    assert block.layers[0].checkpoint and block.layers[0].chunk_edges == 7
-    default = InteractionBlock(1, 8, 12, hidden=4, zero_init=True, checkpoint=True)
-    assert type(default.layers[0]) is InteractionConv and default.layers[0].checkpoint
+        ("everything", ["chunk_edges", "edge_dim", "norm", "num_groups", "recompute", "zero_init"])]
+    assert block.layers[0].recompute and block.layers[0].chunk_edges == 7
+    default = InteractionBlock(1, 8, 12, hidden=4, zero_init=True, recompute=True)
+    assert type(default.layers[0]) is InteractionConv and default.layers[0].recompute
     assert default.layers[0].zero_init
     for bad, match in (("MeanConv", "class path"), ("extra_layers.NoSuchConv", "cannot be imported"),
                        ("extra_layers.torch", "not a torch.nn.Module class")):

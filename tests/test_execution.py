@@ -86,18 +86,18 @@ def test_a_stage_in_checkpoint_stages_is_checkpointed_and_only_it(kernels: str,
     for name in ("proin_pyg.nn.interaction", "proin_pyg.nn.kernels.interaction"):
         where = importlib.import_module(name)
 
-        def counted(fn, *args, _original=where.checkpoint, **kwargs):  # noqa: ANN001, ANN202
+        def counted(fn, *args, _original=where.recompute_in_backward, **kwargs):  # noqa: ANN001, ANN202
             calls.append(1)
             return _original(fn, *args, **kwargs)
-        monkeypatch.setattr(where, "checkpoint", counted)
+        monkeypatch.setattr(where, "recompute_in_backward", counted)
     torch.manual_seed(0)
     net = ProIn(hidden=16, a2a_layers=2).train()
     data = random_scene(6, 50)
     Execution(kernels=kernels, checkpoint_stages=["a2a"], chunk_edges=4).apply(net)
-    assert [layer.checkpoint for layer in net.a2a.layers] == [True, True]
+    assert [layer.recompute for layer in net.a2a.layers] == [True, True]
     others = [layer for name, blocks in net.stage_blocks().items() if name != "a2a"
               for block in blocks for layer in block.layers]
-    assert others and not any(layer.checkpoint for layer in others)
+    assert others and not any(layer.recompute for layer in others)
     assert all(layer.chunk_edges == 4 for layer in net.a2a.layers)
     out = net(data)
     (out.traj.square().mean() + out.logits.square().mean()).backward()
@@ -108,7 +108,7 @@ def test_a_stage_in_checkpoint_stages_is_checkpointed_and_only_it(kernels: str,
     calls.clear()
     Execution(kernels=kernels).apply(net)  # none named: nothing checkpointed
     net(data).traj.sum().backward()
-    assert calls == [] and not any(layer.checkpoint for layer in net.a2a.layers)
+    assert calls == [] and not any(layer.recompute for layer in net.a2a.layers)
     with pytest.raises(ValueError, match="m2a_x"):
         Execution(checkpoint_stages=["m2a_x"])
 
@@ -203,7 +203,7 @@ def test_an_old_config_and_overlay_run_with_their_execution_options(tmp_path: Pa
                                       keep_freed_memory=True)
     net = cli.model.model
     assert net.kernels == "reference" and "kernels" not in net.init_args
-    assert all(type(m) is InteractionConv and m.checkpoint and m.chunk_edges == 2048
+    assert all(type(m) is InteractionConv and m.recompute and m.chunk_edges == 2048
                for m in net.modules() if isinstance(m, InteractionConv))
 
 
@@ -216,8 +216,8 @@ def test_an_old_checkpoint_loads_and_forecasts_as_before() -> None:
     net = module.model
     assert net.init_args["hidden"] == 8 and not set(OLD_EXECUTION) & set(net.init_args)
     assert net.execution == Execution(**OLD_EXECUTION)  # read into the execution options
-    assert net.kernels == "reference" and [m.checkpoint for m in net.a2a.layers] == [True]
-    assert not any(m.checkpoint for m in net.m2a_e.layers)
+    assert net.kernels == "reference" and [m.recompute for m in net.a2a.layers] == [True]
+    assert not any(m.recompute for m in net.m2a_e.layers)
     want = torch.load(OLD / "forecast_74b218b.pt", weights_only=True)  # that commit's forecast
     scene = want["scene"]
     with torch.no_grad():

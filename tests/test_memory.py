@@ -88,7 +88,7 @@ def test_lean_overlay_recomputes_every_stage_of_a_dataset_config() -> None:
     assert cli.execution.kernels == "auto" and cli.execution.keep_freed_memory is True
     blocks = cli.model.model.stage_blocks()
     assert set(blocks) == set(STAGES)
-    assert all(layer.checkpoint and layer.chunk_edges == 32768
+    assert all(layer.recompute and layer.chunk_edges == 32768
                for stage in blocks.values() for block in stage for layer in block.layers)
     args = cli.model.model.init_args
     assert "checkpoint_stages" not in args  # how the network runs is not in its init_args

@@ -199,7 +199,7 @@ def _per_target_loop(conv: InteractionConv, x_src, x_dst, ei, ea):
 
 def test_checkpointed_reference_layer_keeps_no_weights_after_backward():
     torch.manual_seed(0)
-    conv = InteractionConv(4, 4, hidden=8, post="none", checkpoint=True)
+    conv = InteractionConv(4, 4, hidden=8, post="none", recompute=True)
     set_backend(conv, "reference")
     x_src, x_dst = torch.randn(6, 4, requires_grad=True), torch.randn(3, 4)
     ei = torch.tensor([[0, 1, 2, 3, 4, 5], [0, 0, 1, 1, 2, 2]])

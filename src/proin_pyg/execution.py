@@ -28,11 +28,12 @@ from typing import Any, Optional
 
 from torch import nn
 
+from proin_pyg.nn.interaction import RenamedOptionWarning
 from proin_pyg.nn.kernels import check_kernels, set_backend
 from proin_pyg.nn.proin import STAGES, ProIn
 
 __all__ = ["DEPRECATED_NETWORK_ARGS", "EXECUTION", "Execution", "ExecutionOptionWarning", "migrate_argv",
-           "migrate_config", "network_execution", "split_network_args"]
+           "migrate_config", "network_execution", "set_recompute", "split_network_args"]
 
 EXECUTION = "execution"  #: the config section (top-level key) of the execution options
 NETWORK_PATH = ("model", "init_args", "model", "init_args")  #: the network's init_args in a config
@@ -91,9 +92,11 @@ class Execution:
         """Run ``module`` this way, in place: every layer on ``kernels``
         (:func:`~proin_pyg.nn.kernels.set_backend`) and, in every network inside it with
         interaction stages (``stage_blocks()``), each layer of the stages named by
-        ``checkpoint_stages`` checkpointed in ranges of ``chunk_edges``, the others not. A layer
-        without a ``checkpoint`` attribute (an interaction layer of your own that does not offer
-        it) is left as it is. Parameters and ``state_dict`` do not change. Returns ``module``."""
+        ``checkpoint_stages`` checkpointed in ranges of ``chunk_edges`` (its ``recompute`` set), the
+        others not. A layer without a ``recompute`` attribute (an interaction layer of your own that
+        does not offer it) is left as it is; one with the former name ``checkpoint`` instead gets
+        that set (a :class:`~proin_pyg.nn.interaction.RenamedOptionWarning`). Parameters and
+        ``state_dict`` do not change. Returns ``module``."""
         set_backend(module, self.kernels)
         for net in module.modules():
             stages = getattr(net, "stage_blocks", None)
@@ -102,9 +105,7 @@ class Execution:
             for name, blocks in stages().items():
                 for block in blocks:
                     for layer in block.modules():
-                        if hasattr(layer, "checkpoint") and hasattr(layer, "chunk_edges"):
-                            layer.checkpoint = name in self.checkpoint_stages
-                            layer.chunk_edges = self.chunk_edges
+                        set_recompute(layer, name in self.checkpoint_stages, self.chunk_edges)
             if isinstance(net, ProIn):
                 net.kernels = self.kernels
             net.execution = dataclasses.replace(self)
@@ -121,6 +122,23 @@ class Execution:
             add(memory.release_free_heap)
         if self.keep_freed_memory and trainer is not None:
             memory.tune_cpu_allocator(trainer.strategy.root_device)
+
+
+def set_recompute(layer: nn.Module, recompute: bool, chunk_edges: int) -> None:
+    """``layer.recompute`` and ``layer.chunk_edges`` set, on a layer that has both; a layer of your
+    own with the former name ``checkpoint`` (and ``chunk_edges``) gets that set, with one
+    :class:`~proin_pyg.nn.interaction.RenamedOptionWarning`; any other layer is left as it is."""
+    if not hasattr(layer, "chunk_edges"):
+        return
+    if hasattr(layer, "recompute"):
+        layer.recompute = recompute
+    elif hasattr(layer, "checkpoint"):
+        warnings.warn(f"{type(layer).__name__}.checkpoint is read as the former name of recompute; "
+                      "rename the attribute", RenamedOptionWarning, stacklevel=3)
+        layer.checkpoint = recompute
+    else:
+        return
+    layer.chunk_edges = chunk_edges
 
 
 def _deprecated(cls: type, names: Sequence[str], where: str) -> None:

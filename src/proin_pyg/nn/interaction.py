@@ -21,16 +21,37 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import warnings
 from typing import Any, Callable, Optional, Union
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.utils.checkpoint import checkpoint
+from torch.utils.checkpoint import checkpoint as recompute_in_backward
 from torch_geometric.nn import MessagePassing
 
 from .sums import index_sum, segment_softmax
 from .mlp import MLP, make_norm
+
+
+class RenamedOptionWarning(DeprecationWarning):
+    """A layer option passed, set or read under its former name (``checkpoint``, now ``recompute``)."""
+
+
+# shown once per place (a DeprecationWarning outside __main__ is hidden by default)
+warnings.filterwarnings("default", category=RenamedOptionWarning)
+
+
+def renamed_recompute(recompute: bool, checkpoint: Optional[bool], where: str) -> bool:
+    """The ``recompute`` option of ``where``, given as ``recompute`` or under its former name
+    ``checkpoint`` (one :class:`RenamedOptionWarning`; both given and different: ValueError)."""
+    if checkpoint is None:
+        return bool(recompute)
+    warnings.warn(f"{where}(checkpoint=...) is renamed recompute=... (the per-edge work recomputed in "
+                  "the backward pass)", RenamedOptionWarning, stacklevel=3)
+    if recompute and not checkpoint:
+        raise ValueError(f"{where}: recompute=True and checkpoint=False (its former name) disagree")
+    return bool(checkpoint)
 
 
 class InteractionConv(MessagePassing):
@@ -46,29 +67,32 @@ class InteractionConv(MessagePassing):
         num_groups: groups for ``norm="group"``.
         zero_init: start the post block's residual branch at zero (its last norm's scale, or the
             Linear when ``norm="none"``), so that the layer begins as out = ReLU(a_i).
-        checkpoint: recompute the per-edge work in the backward pass instead of keeping its
-            activations (same values and gradients, less memory).
-        chunk_edges: with ``checkpoint``, the fused kernels recompute target ranges of about this
+        recompute: recompute the per-edge work in the backward pass instead of keeping its
+            activations (activation checkpointing: same values and gradients, less memory).
+        chunk_edges: with ``recompute``, the fused kernels recompute target ranges of about this
             many edges each (the reference recomputes the whole layer at once).
+        checkpoint: the former name of ``recompute`` (deprecated: a :class:`RenamedOptionWarning`).
 
     Backend hook: a subclass that computes eq. 3/4 another way (``FusedInteractionConv`` in
     :mod:`proin_pyg.nn.kernels`) overrides :meth:`forward` only. It may read the parameters
     ``w1``, ``w2``, ``w3`` (bias-free Linear), ``phi1``, ``phi2``, ``phi3``
     (:class:`~proin_pyg.nn.mlp.MLP`: ``lin1``, ``norm``, ``lin2``, :meth:`~proin_pyg.nn.mlp.MLP.hidden`;
     ``phi3.lin2`` has no bias) and the settings ``src_channels``, ``dst_channels``, ``hidden``,
-    ``checkpoint``, ``chunk_edges``; it computes a' and hands it to :meth:`finish`. These names are
-    the contract; nothing else of this class is.
+    ``recompute``, ``chunk_edges``; it computes a' and hands it to :meth:`finish`. These names are
+    the contract; nothing else of this class is (the attribute ``checkpoint`` still reads and sets
+    ``recompute``, with a :class:`RenamedOptionWarning`).
     """
 
     def __init__(self, src_channels: int, dst_channels: int, hidden: int = 128, edge_dim: int = 2,
                  post: str = "lanegcn", norm: str = "layer", num_groups: int = 1,
-                 zero_init: bool = False, checkpoint: bool = False,
-                 chunk_edges: int = 32768) -> None:
+                 zero_init: bool = False, recompute: bool = False,
+                 chunk_edges: int = 32768, checkpoint: Optional[bool] = None) -> None:
         super().__init__(aggr="sum", node_dim=0)
         if post not in ("lanegcn", "none"):
             raise ValueError(f"unknown post block {post!r} (use 'lanegcn' or 'none')")
         self.src_channels, self.dst_channels, self.hidden = src_channels, dst_channels, hidden
-        self.checkpoint, self.chunk_edges = checkpoint, int(chunk_edges)
+        self.recompute = renamed_recompute(recompute, checkpoint, type(self).__name__)
+        self.chunk_edges = int(chunk_edges)
         self.w1 = nn.Linear(dst_channels, hidden, bias=False)
         self.w2 = nn.Linear(dst_channels, hidden, bias=False)
         self.w3 = nn.Linear(hidden, hidden, bias=False)
@@ -111,14 +135,25 @@ class InteractionConv(MessagePassing):
         args = (edge_index, x_src, self.w1(x_dst), edge_attr, (x_src.size(0), x_dst.size(0)))
         self._keep_alpha = True  # only this call keeps α: a recomputation in backward does not
         try:
-            if self.checkpoint and torch.is_grad_enabled():
-                agg = checkpoint(self._propagate, *args, use_reentrant=False)
+            if self.recompute and torch.is_grad_enabled():
+                agg = recompute_in_backward(self._propagate, *args, use_reentrant=False)
             else:
                 agg = self._propagate(*args)
         finally:
             self._keep_alpha = False
         alpha, self._alpha = self._alpha, None
         return agg + self.w2(x_dst), alpha
+
+    @property
+    def checkpoint(self) -> bool:
+        """The former name of ``recompute`` (deprecated: a :class:`RenamedOptionWarning`)."""
+        warnings.warn("InteractionConv.checkpoint is renamed recompute", RenamedOptionWarning, stacklevel=2)
+        return self.recompute
+
+    @checkpoint.setter
+    def checkpoint(self, value: bool) -> None:
+        warnings.warn("InteractionConv.checkpoint is renamed recompute", RenamedOptionWarning, stacklevel=2)
+        self.recompute = bool(value)
 
     def _propagate(self, edge_index: Tensor, m: Tensor, aw: Tensor, edge_attr: Tensor,
                    size: tuple[int, int]) -> Tensor:
@@ -161,8 +196,8 @@ class InteractionConv(MessagePassing):
         self._zero_residual()
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001
-        # checkpoints from before φ3's last Linear lost its bias: that bias never changed an
-        # output (see __init__), so it is dropped
+        # saved checkpoint files from before φ3's last Linear lost its bias: that bias never
+        # changed an output (see __init__), so it is dropped
         state_dict.pop(prefix + "phi3.lin2.bias", None)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
@@ -184,19 +219,25 @@ def repeat_targets(edge_index: Tensor, edge_attr: Tensor, copies: int) -> tuple[
 
 #: the options :class:`InteractionBlock` offers to its layer factory, passed as keywords to the
 #: factory's parameters of these names (all of them to one that takes ``**kwargs``)
-LAYER_OPTIONS = ("edge_dim", "norm", "num_groups", "zero_init", "checkpoint", "chunk_edges")
+LAYER_OPTIONS = ("edge_dim", "norm", "num_groups", "zero_init", "recompute", "chunk_edges")
 
 
 def layer_options(conv: Callable[..., nn.Module], options: dict[str, Any]) -> dict[str, Any]:
-    """The entries of ``options`` that the factory ``conv`` accepts as keywords."""
+    """The entries of ``options`` that the factory ``conv`` accepts as keywords. A factory that
+    names the former ``checkpoint`` and not ``recompute`` gets ``recompute`` as ``checkpoint`` (a
+    :class:`RenamedOptionWarning`)."""
     try:
         params = inspect.signature(conv).parameters
     except (TypeError, ValueError):  # no signature to read (a builtin): pass them all
         return dict(options)
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
         return dict(options)
-    return {k: v for k, v in options.items()
-            if k in params and params[k].kind is not inspect.Parameter.POSITIONAL_ONLY}
+    keyword = {k for k, p in params.items() if p.kind is not inspect.Parameter.POSITIONAL_ONLY}
+    if "recompute" in options and "checkpoint" in keyword and "recompute" not in keyword:
+        warnings.warn(f"the layer factory {getattr(conv, '__qualname__', conv)!r} takes checkpoint=, now "
+                      "named recompute=; it is passed as checkpoint=", RenamedOptionWarning, stacklevel=3)
+        options = {("checkpoint" if k == "recompute" else k): v for k, v in options.items()}
+    return {k: v for k, v in options.items() if k in keyword}
 
 
 def layer_factory(spec: Union[str, Callable[..., nn.Module], None]) -> Callable[..., nn.Module]:
@@ -241,24 +282,28 @@ class InteractionBlock(nn.Module):
         conv: the layer factory, called once per layer as
             ``conv(src_channels, dst_channels, hidden, **options)`` with those of the options
             :data:`LAYER_OPTIONS` (``edge_dim``, ``norm``, ``num_groups``, ``zero_init``,
-            ``checkpoint``, ``chunk_edges``) that it names as parameters (all of them if it takes
-            ``**kwargs``); ``None`` is :class:`InteractionConv`; a class path string is imported
+            ``recompute``, ``chunk_edges``) that it names as parameters (all of them if it takes
+            ``**kwargs``; one naming the former ``checkpoint`` gets ``recompute`` under that name);
+            ``None`` is :class:`InteractionConv`; a class path string is imported
             (:func:`layer_factory`). The layer maps
             ``(x_src, x_dst, edge_index, edge_attr, return_attention=False)`` to [Nd, D], or with
             ``return_attention`` to ([Nd, D], weights [E, *]) (docs/extending.md).
+        checkpoint: the former name of ``recompute`` (deprecated: a :class:`RenamedOptionWarning`).
     """
 
     def __init__(self, num_layers: int, src_channels: int, dst_channels: int, hidden: int = 128,
                  edge_dim: int = 2, norm: str = "layer", num_groups: int = 1,
-                 zero_init: bool = False, checkpoint: bool = False,
+                 zero_init: bool = False, recompute: bool = False,
                  chunk_edges: int = 32768,
-                 conv: Union[str, Callable[..., nn.Module], None] = None) -> None:
+                 conv: Union[str, Callable[..., nn.Module], None] = None,
+                 checkpoint: Optional[bool] = None) -> None:
         super().__init__()
         if num_layers < 1:
             raise ValueError("num_layers must be >= 1")
+        recompute = renamed_recompute(recompute, checkpoint, type(self).__name__)
         conv = layer_factory(conv)
         options = layer_options(conv, dict(edge_dim=edge_dim, norm=norm, num_groups=num_groups,
-                                           zero_init=zero_init, checkpoint=checkpoint,
+                                           zero_init=zero_init, recompute=recompute,
                                            chunk_edges=chunk_edges))
         self.layers = nn.ModuleList(conv(src_channels, dst_channels, hidden, **options)
                                     for _ in range(num_layers))

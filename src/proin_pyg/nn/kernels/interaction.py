@@ -23,7 +23,7 @@ from typing import NamedTuple, Optional, Sequence
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch.utils.checkpoint import checkpoint
+from torch.utils.checkpoint import checkpoint as recompute_in_backward
 
 from ..interaction import InteractionBlock, InteractionConv
 from .base import use_fused
@@ -129,7 +129,7 @@ def attend(conv: InteractionConv, x_src: Tensor, x_dst: Tensor, edges: EdgeSet, 
     if edges.group_src is not None:  # groups share their source: add its part once per group
         edge_part = edge_part.add_(edges.gather_group_src(src_part))
         src_part = None
-    if conv.checkpoint and edges.num_edges > conv.chunk_edges:
+    if conv.recompute and edges.num_edges > conv.chunk_edges:
         out, alpha = _chunked(conv, src_part, dst_part, edge_part, edges, fw, return_attention)
     else:
         out, alpha = _softmax_sum(conv, src_part, dst_part, edge_part, edges, fw, return_attention)
@@ -154,7 +154,7 @@ def _chunked(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Tensor
     for (_, _, part), dst_chunk, edge_chunk in zip(chunks, dst_parts, edge_parts):
         args = (conv, src_part, dst_chunk, edge_chunk, part, fw, return_attention)
         if torch.is_grad_enabled():
-            out, alpha = checkpoint(_softmax_sum, *args, use_reentrant=False)
+            out, alpha = recompute_in_backward(_softmax_sum, *args, use_reentrant=False)
         else:
             out, alpha = _softmax_sum(*args)
         outs.append(out)
