@@ -7,8 +7,9 @@ increment (``__inc__``) and adds it scene by scene before one concatenation. For
 counts once per batch and adds all offsets of an attribute in one operation; values that are not
 tensors go through PyG's own collation. The result is a ``torch_geometric.data.Batch`` with the same
 attributes, slices and increments as ``Batch.from_data_list`` (tested), so ``get_example``,
-``to_data_list`` and device transfer work as usual. About 2.2x faster on 32 AV1 scenes
-(bench/README.md).
+``to_data_list`` and device transfer work as usual. Faster: no per-scene, per-attribute
+``__inc__`` call and addition (bench/collate.py against ``Batch.from_data_list``: bench/README.md,
+"Batching").
 """
 from __future__ import annotations
 
@@ -137,8 +138,9 @@ def _collate_tensor(first: HeteroData, attr: str, values: list[Tensor], store: A
 def _add_increments(value: Tensor, incs: Tensor, sizes: np.ndarray, dim: int) -> None:
     """In place: ``value`` += each item's increment, repeated over its ``sizes`` entries along
     ``dim``. ``incs`` [B] (one per item) or [B, rows] (one per row of ``value``'s other dimension,
-    e.g. edge_index [2, E]). numpy's repeat and in-place add on the CPU (3x faster than torch's
-    ``repeat_interleave`` at these sizes), torch's elsewhere."""
+    e.g. edge_index [2, E]). numpy's repeat and in-place add on the CPU (less per-call overhead than
+    torch's ``repeat_interleave`` at these sizes; part of bench/collate.py's figure), torch's
+    elsewhere."""
     if not value.numel():
         return
     if value.device.type != "cpu" or value.requires_grad:

@@ -1,15 +1,17 @@
 """Compact, exact, atomic serialisation of one scenario graph (one file per scene).
 
 Container (``.scene``, format version 2), chosen because loading must cost well under a
-millisecond: ``torch.load`` of a zip archive or ``np.load`` of an ``.npz`` spends 100-300 µs in
-archive bookkeeping alone and adds ~100 bytes per array, and neither involves pickle-free raw
-views. The layout (integers little-endian) is::
+millisecond: ``torch.load`` of a zip archive or ``np.load`` of an ``.npz`` spends its time in
+archive bookkeeping (a directory entry and a header per array) and stores those per array, and
+neither gives pickle-free raw views (bench/data.py measures the loading rate and the bytes per
+scene of this format: bench/README.md, "Data processing and loading"). The layout (integers little-endian) is::
 
     b"PSG2" | uint32 header length H | uint64 file length | uint32 CRC-32 of everything after
     these 20 bytes | H bytes of zlib-compressed UTF-8 JSON | padding | payload
 
 The file length and the checksum make an empty, truncated, extended or bit-flipped file a
-:class:`CorruptSceneError` naming the file (checking them costs ~2 % of a load); a dataset rebuilds
+:class:`CorruptSceneError` naming the file (checking them is one CRC-32 pass over bytes already read,
+included in bench/data.py's loading rate); a dataset rebuilds
 such a scene from its raw input.
 
 The header lists every stored value in insertion order as
@@ -31,7 +33,8 @@ dtype. Codecs (all exact; the encoder verifies every derived value and falls bac
 - ``same``: ``lane.pos`` when it equals ``lane.x[:, 2:4]`` (the schema: pos = (Cx, Cy)).
 - ``chain``: ``('lane', 'pre_d', 'lane').edge_index`` as only its edges that are not the
   within-lane chain i -> i + d (those follow from ``lane_id``: a lane's nodes are consecutive),
-  when the edges are sorted by (source, target); about 10 % / 20 % / 40 % of pre_1 / 2 / 4 remain.
+  when the edges are sorted by (source, target); only the edges that leave a lane remain, more of
+  them the larger d.
 - ``rev``: ``('lane', 'suc_d', 'lane').edge_index`` when it is ``pre_d``'s edge_index with its
   two rows swapped (source d hops after the target = reversed pre_d edge).
 

@@ -56,8 +56,9 @@ def transform_fresh(transform: object, data: HeteroData) -> HeteroData:
     """``transform(data)`` for a graph that nothing else holds (one just loaded from disk).
 
     ``BaseTransform.__call__`` shallow-copies its input so that ``forward`` cannot change the
-    caller's graph; a ``Compose`` copies once more, and each copy of a scenario graph costs about
-    0.1 ms (a tenth of loading one). For a fresh graph that protection guards nothing, so a
+    caller's graph; a ``Compose`` copies once more, and each copy walks every store of a scenario
+    graph (paid per scene; bench/data.py's loading rate includes this path). For a fresh graph that
+    protection guards nothing, so a
     ``BaseTransform`` with the default ``__call__`` gets ``forward(data)``, a ``Compose`` each of
     its transforms in turn; anything else is called as usual.
     """
@@ -72,7 +73,7 @@ def transform_fresh(transform: object, data: HeteroData) -> HeteroData:
 
 def _radius_pairs(src_pos: np.ndarray, dst_pos: np.ndarray,
                   radius: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs with ‖src − dst‖ ≤ radius (numpy: several times faster than torch at these sizes).
+    """Pairs with ‖src − dst‖ ≤ radius (numpy: less per-call overhead than torch at these sizes).
 
     Args:
         src_pos: [S, 2] source positions.
@@ -82,7 +83,7 @@ def _radius_pairs(src_pos: np.ndarray, dst_pos: np.ndarray,
     Returns:
         (src, dst) int64 [E] each, sorted by target then source.
     """
-    # contiguous source columns: the broadcast subtraction runs several times faster on them
+    # contiguous source columns: the broadcast subtraction reads them with unit stride
     sx, sy = np.ascontiguousarray(src_pos[:, 0]), np.ascontiguousarray(src_pos[:, 1])
     dist2 = np.subtract(dst_pos[:, 0:1], sx)  # [D, S], reused in place below
     dist2 *= dist2
@@ -196,7 +197,8 @@ def _repeat_rows(attr: np.ndarray, k: int) -> np.ndarray:
     """Each row of ``attr`` [E, C] repeated ``k`` times in place -> [E·k, C]."""
     if attr.dtype == np.float32 and attr.ndim == 2 and attr.shape[1] == 2 \
             and attr.flags.c_contiguous:
-        # A (float32, float32) row is one 8-byte element: copying those is several times faster.
+        # A (float32, float32) row is one 8-byte element: np.repeat copies one item per row, not two
+        # along an axis.
         packed = attr.view(np.int64)[:, 0]
         return np.repeat(packed, k).view(np.float32).reshape(-1, 2)
     return np.repeat(attr, k, axis=0)
@@ -206,7 +208,8 @@ def pin_num_nodes(data: HeteroData) -> None:
     """In place: set ``num_nodes`` of the agent and lane stores explicitly.
 
     PyG infers a store's node count by scanning its attributes, once per edge type and scene
-    during collation; an explicit ``num_nodes`` makes batching roughly a third faster. The count
+    during collation; an explicit ``num_nodes`` spares that scan (batching is measured by
+    bench/collate.py: bench/README.md, "Batching"). The count
     comes from ``pos`` [n, 2] when present (every scenario graph has it).
     """
     stores = data._node_store_dict

@@ -1,8 +1,9 @@
 """The layers' neighbourhood sum, written as ``index_add_`` (issue 25).
 
 PyG's sum aggregation broadcasts the index and calls ``scatter_add_``, which ONNX exports as
-``ScatterElements`` (slow in onnxruntime: 13-15 ms per LaneConv sum at hidden 128); the same sum as
-``index_add_`` exports as ``ScatterND`` with a row index (docs/export.md has the timings). Eager
+``ScatterElements`` (slow in onnxruntime: one update per element, not per row); the same sum as
+``index_add_`` exports as ``ScatterND`` with a row index (docs/export.md, "Sums that export well",
+has the timings of ``bench/export_layers.py``). Eager
 results are the same sums (float32 rounding: the order of the additions may differ).
 """
 from __future__ import annotations

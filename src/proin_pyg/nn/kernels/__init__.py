@@ -10,7 +10,7 @@
 - ``"fused"``: the subclasses of this package, :class:`FusedInteractionConv`,
   :class:`FusedInteractionBlock`, :class:`FusedLaneConv` and :class:`FusedLaneConvs` (folded
   weights, target-sorted edges, CSR products; first-order autograd only), faster on a CPU
-  (bench/README.md).
+  (bench/README.md, "Network backends").
 - ``"auto"`` (default): the same subclasses, each running ``fused`` where its input lives on a CPU
   and the reference ``forward`` elsewhere (:func:`use_fused`; on CUDA the fused kernels' sorting
   and CSR building cost host synchronisations, and PyG's scatter kernels are the ones tuned for

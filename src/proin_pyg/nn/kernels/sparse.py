@@ -2,7 +2,9 @@
 (the fused kernels' edge structures; docs/performance.md).
 
 torch's index_add / scatter_add (the backward of a gather and the forward of a scatter-sum) are the
-slowest per-edge ops on CPU; a CSR sparse x dense product computes the same sums several times faster.
+slowest per-edge ops on CPU; a CSR sparse x dense product computes the same sums row by row, each
+target's edges contiguous (the fused against the reference backend: bench/README.md, "Network
+backends").
 :class:`EdgeSet` sorts the edges of one edge type by target once per forward and keeps the CSR
 incidence matrices, so every layer on that edge type reuses them. First-order autograd only.
 """
@@ -259,7 +261,8 @@ class EdgeSet:
 
     def segment_max(self, x: Tensor) -> Tensor:
         """[E, C] -> [Nd, C] max over each target's edges (no gradient; -inf for targets without
-        edges). A scatter-reduce: on a CPU ~10x faster than ``torch.segment_reduce`` here."""
+        edges). A scatter-reduce, not ``torch.segment_reduce`` (slower on a CPU: docs/performance.md,
+        "Measured and not kept"; no bench script measures it)."""
         with torch.no_grad():
             out = x.new_full((self.num_dst, x.size(1)), float("-inf"))
             return out.scatter_reduce_(0, self.dst[:, None].expand_as(x), x, "amax")
