@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 from collections.abc import Sequence
@@ -29,6 +28,7 @@ from torch import Tensor
 from proin_pyg.checkpoint_files import read_checkpoint
 from proin_pyg.data.datamodule import ScenarioDataModule
 from proin_pyg.ensemble import ensemble_heads, flatten_heads
+from proin_pyg.files import atomic_write_text
 from proin_pyg.forecasts import focal_predictions
 from proin_pyg.metrics import forecasting_metrics
 from proin_pyg.module import ProInModule
@@ -113,10 +113,8 @@ def format_summary(per_ckpt: Sequence[dict[str, dict[str, float]]]) -> str:
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    """Whole or not at all: a temporary file beside ``path``, then an atomic rename."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1) + "\n")
-    os.replace(tmp, path)
+    """Whole or not at all (:func:`proin_pyg.files.atomic_write_text`)."""
+    atomic_write_text(path, json.dumps(payload, indent=1) + "\n")
 
 
 def score_checkpoint(checkpoint: str, split: str, batch_size: int) -> dict[str, dict[str, float]]:

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from proin_pyg.files import atomic_write_text
 from proin_pyg.paired import paired
 
 #: the checkout whose conf/ the rows name: the repository of an editable install, else the current folder
@@ -97,13 +98,7 @@ def _claim(out: Path) -> None:
                                   "choose a new --out folder")
     out.mkdir(parents=True, exist_ok=True)
     if not (out / MARKER).is_file():
-        _write_text(out / MARKER, json.dumps({"made_by": "bench/table.py"}) + "\n")
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+        atomic_write_text(out / MARKER, json.dumps({"made_by": "bench/table.py"}) + "\n")
 
 
 def run_yaml(run_dir: Path, seed: int, root: str, map_dir: str | None) -> str:
@@ -157,8 +152,8 @@ def execute(run_dir: Path, args: list[str], record: dict[str, Any], seed: int, r
             raise ValueError(f"{run_dir} was started with {before}, not {record}: use another --out or "
                              "the same configs and overrides")
     else:
-        _write_text(asked, json.dumps(record, indent=1) + "\n")
-    _write_text(run_dir / "run.yaml", run_yaml(run_dir, seed, root, map_dir))
+        atomic_write_text(asked, json.dumps(record, indent=1) + "\n")
+    atomic_write_text(run_dir / "run.yaml", run_yaml(run_dir, seed, root, map_dir))
     record_machine(run_dir)
     last = run_dir / "checkpoints" / "last.ckpt"
     full = args + (["--ckpt_path", str(last)] if last.is_file() else [])
@@ -313,12 +308,12 @@ def record_machine(run_dir: Path) -> None:
     """Write ``machine.json`` at a run's start; a resume on another machine is noted in it."""
     path, here = run_dir / "machine.json", fingerprint()
     if not path.is_file():
-        _write_text(path, json.dumps({"machine": here}, indent=1) + "\n")
+        atomic_write_text(path, json.dumps({"machine": here}, indent=1) + "\n")
         return
     record = json.loads(path.read_text())
     if record.get("machine") != here and here not in record.get("resumed_elsewhere", []):
         record.setdefault("resumed_elsewhere", []).append(here)
-        _write_text(path, json.dumps(record, indent=1) + "\n")
+        atomic_write_text(path, json.dumps(record, indent=1) + "\n")
 
 
 def collect(out: Path, rows: Sequence[Row], seeds: Sequence[int],
@@ -359,7 +354,7 @@ def run_table(base: Path, rows: Sequence[Row], seeds: Sequence[int], out: Path, 
                 failures.append(f"{row.label} seed {seed}: {status}")
     table = format_table(collect(out, rows, seeds), reference, collect(out, rows, seeds, "machine.json"))
     if not dry_run:
-        _write_text(out / "table.md", table + "\n")
+        atomic_write_text(out / "table.md", table + "\n")
     return table, failures
 
 
