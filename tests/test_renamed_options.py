@@ -100,3 +100,16 @@ def test_a_layer_of_the_former_contract_is_passed_and_set_its_checkpoint() -> No
     assert _renamed(caught)
     assert all(layer.checkpoint and layer.chunk_edges == 7 for layer in net.a2a.layers)
     assert not any(layer.checkpoint for layer in net.m2a_e.layers)
+
+
+def test_a_layer_pickled_before_the_rename_unpickles_with_its_setting() -> None:
+    import pickle
+
+    conv = InteractionConv(4, 4, hidden=8, recompute=True)
+    state = conv.__dict__.copy()
+    state["checkpoint"] = state.pop("recompute")  # the instance dict of the former class
+    old = InteractionConv.__new__(InteractionConv)
+    old.__setstate__(state)
+    assert old.recompute is True and "checkpoint" not in vars(old)
+    again = pickle.loads(pickle.dumps(old))
+    assert again.recompute is True and list(again.state_dict()) == list(conv.state_dict())

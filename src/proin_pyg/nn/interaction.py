@@ -155,6 +155,12 @@ class InteractionConv(MessagePassing):
         warnings.warn("InteractionConv.checkpoint is renamed recompute", RenamedOptionWarning, stacklevel=2)
         self.recompute = bool(value)
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # a whole layer pickled before the rename holds ``checkpoint`` in its __dict__
+        if "recompute" not in state:
+            state["recompute"] = bool(state.pop("checkpoint", False))
+        super().__setstate__(state)
+
     def _propagate(self, edge_index: Tensor, m: Tensor, aw: Tensor, edge_attr: Tensor,
                    size: tuple[int, int]) -> Tensor:
         return self.propagate(edge_index, m=m, aw=aw, edge_attr=edge_attr, size=size)
