@@ -12,7 +12,7 @@ def test_help_lists_every_subcommand_once(capsys: pytest.CaptureFixture[str]) ->
     lines = capsys.readouterr().out.splitlines()
     commands = [*LightningCLI.subcommands(), *TOOLS]
     assert set(commands) == {"fit", "validate", "test", "predict", "forecast", "plot", "synth",
-                             "malloc", "table", "ensemble-heads", "export"}
+                             "malloc", "table", "ensemble-heads", "export", "curve"}
     for name in commands:
         rows = [line for line in lines if line.split()[:1] == [name]]
         assert len(rows) == 1, name  # one line, a description after the name

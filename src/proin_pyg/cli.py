@@ -223,6 +223,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "malloc": ("proin_pyg.memory", "main_malloc"),
     "table": ("proin_pyg.tables", "main"),
     "ensemble-heads": ("proin_pyg.ensemble_report", "main"),
+    "curve": ("proin_pyg.curves", "main"),
     "export": ("proin_pyg.export_cli", "main_export"),
 }
 
@@ -239,6 +240,7 @@ COMMAND_HELP: dict[str, str] = {
     "malloc": "print the environment that runs a command with jemalloc or tcmalloc",
     "table": "the paper's tables: rows x seeds as resumable runs, mean ± std, paired intervals",
     "ensemble-heads": "a self-ensemble checkpoint's heads alone against their k-means ensemble",
+    "curve": "validation metrics per epoch of run folders, and the epoch each curve settles",
     "export": "a checkpoint as ONNX (model.onnx + model.json), checked in onnxruntime",
 }
 
