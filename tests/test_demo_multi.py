@@ -12,29 +12,20 @@ import torch
 from torch_geometric.loader import DataLoader
 
 from graphs import one_thread
+from proin_pyg import metrics_multi
 from proin_pyg.baselines import ConstantVelocity
 from proin_pyg.data.generated import GeneratedDataModule
 from proin_pyg.losses import WorldLoss
-from proin_pyg.metrics_multi import world_metric_collection
 from proin_pyg.module import ProInModule
 from proin_pyg.nn import ProIn
-from proin_pyg.worlds import num_scenes, scene_index, scored_agents, world_probabilities
+from proin_pyg.worlds import scored_agents
 
 STEPS = 500
 
 
 def world_scores(module: ProInModule, loader: list) -> dict[str, float]:
     """The av2 world metrics (K = 6) of ``module`` over the scenes of ``loader``."""
-    metrics = world_metric_collection()
-    module.eval()
-    with torch.no_grad():
-        for batch in loader:
-            traj, prob = module.predict_modes(batch)
-            agent = batch["agent"]
-            scene, scored = scene_index(agent), scored_agents(agent)
-            worlds = world_probabilities(prob, scene, scored, num_scenes(batch))
-            metrics.update(traj[scored], worlds, agent.y[scored], agent.y_valid[scored], scene[scored])
-    return {k: float(v) for k, v in metrics.compute().items() if k.endswith("_6")}
+    return metrics_multi.world_scores(module.eval().predict_modes, loader)
 
 
 @pytest.mark.slow

@@ -23,7 +23,31 @@ from proin_pyg.io.frames import to_world_batched
 from proin_pyg.scenario_names import scenario_names
 from proin_pyg.worlds import num_scenes, scene_index, scored_agents, world_probabilities
 
-__all__ = ["world_forecasts"]
+__all__ = ["scene_worlds", "world_forecasts"]
+
+
+def scene_worlds(batch: HeteroData, traj: Tensor, prob: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The worlds of every scene of a batch in the scene frame, non-finite scenes replaced by
+    constant velocity (module docstring).
+
+    Args:
+        traj: [N, K, F, 2] scene-frame forecasts of all agents; prob: [N, K].
+    Returns:
+        traj [N, K, F, 2] (the replaced scenes' agents at constant velocity in every world), world
+        probabilities float64 [B, K] (1/K for a replaced scene), replaced bool [B].
+    """
+    agent = batch["agent"]
+    count = num_scenes(batch)
+    scene, scored = scene_index(agent), scored_agents(agent)
+    worlds = world_probabilities(prob, scene, scored, count).double()  # [B, K]
+    finite = torch.isfinite(traj).flatten(1).all(dim=1)  # [N]
+    broken = traj.new_zeros(count).index_add(0, scene, (scored & ~finite).to(traj.dtype))
+    bad = (broken > 0) | ~torch.isfinite(worlds).all(dim=1)  # [B]
+    cv = ConstantVelocity(future_steps=traj.shape[2])(batch).traj[0, :, 0]  # [N, F, 2]
+    replace = bad[scene][:, None, None, None]
+    traj = torch.where(replace, cv[:, None].to(traj.dtype).expand_as(traj), traj)
+    worlds = torch.where(bad[:, None], torch.full_like(worlds, 1.0 / worlds.shape[1]), worlds)
+    return traj, worlds, bad
 
 
 def world_forecasts(batch: HeteroData, traj: Tensor, prob: Tensor) -> dict[str, Any]:
@@ -40,14 +64,7 @@ def world_forecasts(batch: HeteroData, traj: Tensor, prob: Tensor) -> dict[str, 
     agent = batch["agent"]
     count = num_scenes(batch)
     scene, scored = scene_index(agent), scored_agents(agent)
-    worlds = world_probabilities(prob, scene, scored, count).double()  # [B, K]
-    finite = torch.isfinite(traj).flatten(1).all(dim=1)  # [N]
-    broken = traj.new_zeros(count).index_add(0, scene, (scored & ~finite).to(traj.dtype))
-    bad = (broken > 0) | ~torch.isfinite(worlds).all(dim=1)  # [B]
-    cv = ConstantVelocity(future_steps=traj.shape[2])(batch).traj[0, :, 0]  # [N, F, 2]
-    replace = bad[scene][:, None, None, None]
-    traj = torch.where(replace, cv[:, None].to(traj.dtype).expand_as(traj), traj)
-    worlds = torch.where(bad[:, None], torch.full_like(worlds, 1.0 / worlds.shape[1]), worlds)
+    traj, worlds, bad = scene_worlds(batch, traj, prob)
     origin = batch.origin.double().reshape(count, 2)[scene]
     rotation = batch.rotation.double().reshape(count, 2, 2)[scene]
     city = to_world_batched(traj.double(), origin, rotation).detach().cpu()  # [N, K, F, 2]

@@ -34,11 +34,15 @@ Counting rules:
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
+from typing import Any
+
 import torch
 from torch import Tensor
 from torchmetrics import Metric, MetricCollection
 
 from proin_pyg.metrics import displacement_errors, select_best
+from proin_pyg.worlds import num_scenes, scene_index, scored_agents, world_probabilities
 
 __all__ = [
     "ActorCollisionRate",
@@ -47,8 +51,10 @@ __all__ = [
     "AvgMinADE",
     "AvgMinFDE",
     "world_collisions",
+    "world_inputs",
     "world_metric_collection",
     "world_metrics",
+    "world_scores",
 ]
 
 _PAIR_CHUNK = 1 << 22
@@ -253,3 +259,31 @@ def world_metric_collection(ks: tuple[int, ...] = (6, 1), miss_threshold: float 
             metrics[f"{cls.name}_{k}"] = cls(k=k, miss_threshold=miss_threshold,
                                              collision_threshold=collision_threshold)
     return MetricCollection(metrics, compute_groups=False)
+
+
+def world_inputs(batch: Any, traj: Tensor, prob: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """What the world metrics' ``update`` takes for a batch, from every agent's forecast.
+
+    Args:
+        traj: [N, K, F, 2] scene-frame forecasts of all agents; prob: [N, K].
+    Returns:
+        traj [A, K, F, 2] of the A scored agents, world probabilities [B, K]
+        (:func:`proin_pyg.worlds.world_probabilities`: for a single-agent model, mode k of every
+        agent read as world k), y [A, F, 2], valid bool [A, F], scene long [A].
+    """
+    agent = batch["agent"]
+    scene, scored = scene_index(agent), scored_agents(agent)
+    worlds = world_probabilities(prob, scene, scored, num_scenes(batch))
+    return traj[scored], worlds, agent.y[scored], agent.y_valid[scored], scene[scored]
+
+
+def world_scores(predict_modes: Callable[[Any], tuple[Tensor, Tensor]], batches: Iterable[Any],
+                 ks: tuple[int, ...] = (6,)) -> dict[str, float]:
+    """The world metrics (:func:`world_metric_collection`, for ``ks``) over ``batches``, from
+    ``predict_modes(batch) -> (traj [N, K, F, 2], prob [N, K])`` (e.g.
+    :meth:`proin_pyg.module.ProInModule.predict_modes`), without gradients."""
+    metrics = world_metric_collection(ks=ks)
+    with torch.no_grad():
+        for batch in batches:
+            metrics.update(*world_inputs(batch, *predict_modes(batch)))
+    return {name: float(value) for name, value in metrics.compute().items()}

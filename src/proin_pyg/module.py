@@ -34,8 +34,8 @@ from proin_pyg.network_fit import DATA_FIXED_ARGS, network_mismatches
 from proin_pyg.registry import RUNTIME_ARGS, check_hyper_parameters, init_args_problem, network_class
 from proin_pyg.report import ScenarioReport
 from proin_pyg.report_worlds import WorldReport, count_columns, merge_rows, world_columns
-from proin_pyg.metrics_multi import world_metric_collection
-from proin_pyg.worlds import num_scenes, scene_index, scored_agents, world_probabilities
+from proin_pyg.metrics_multi import world_inputs, world_metric_collection
+from proin_pyg.worlds import num_scenes, scene_index, scored_agents
 from proin_pyg.report import finite_or_none as _finite_or_none  # noqa: F401 (its former name)
 from proin_pyg.scenario_names import scenario_names
 from proin_pyg.schedule import PAPER_LR_SCHEDULE, PAPER_STAGE2_START, lr_at, validate_schedule
@@ -337,10 +337,7 @@ class ProInModule(LightningModule):
 
     def _evaluate_worlds(self, batch: HeteroData, traj: Tensor, prob: Tensor, where: str) -> None:
         """Multi-agent metrics of the batch's scenes: traj [N, K, F, 2], prob [N, K] of all agents."""
-        agent = batch["agent"]
-        scene, scored = scene_index(agent), scored_agents(agent)
-        worlds = world_probabilities(prob, scene, scored, num_scenes(batch))  # [B, K]
-        args = (traj[scored], worlds, agent.y[scored], agent.y_valid[scored], scene[scored])
+        args = world_inputs(batch, traj, prob)
         (self.test_worlds if where == "test" else self.val_worlds).update(*args)
         if where == "test":
             self.test_world_report.update(batch, *args)

@@ -30,7 +30,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -124,23 +124,31 @@ class SubmissionWriter(BasePredictionWriter):
             probs = {int(sid): prob for sid, _, _, _, prob in scenarios}
             write_av1_h5(out, preds, probs)
         else:
-            write_av2_parquet(out, _rows(scenarios, worlds), worlds=worlds)
+            write_av2_parquet(out, entry_rows(scenarios, worlds), worlds=worlds)
         tracks = f" ({sum(len(s[2]) for s in scenarios)} scored tracks)" if worlds else ""
         print(f"wrote {len(scenarios)} scenarios{tracks} to {out}")
-        for path, (sid, city, tid, traj, prob) in zip(json_paths, scenarios):
-            agents = dict(zip(tid, ((t, prob) for t in traj))) if worlds else {tid: (traj, prob)}
-            write_scenario_json(path, sid, city, agents)
+        for path, entry in zip(json_paths, scenarios):
+            write_scenario_json(path, entry[0], entry[1], entry_agents(entry, worlds))
 
 
-def _rows(scenarios: list[tuple[str, str, Any, np.ndarray, np.ndarray]], worlds: bool
-          ) -> Iterator[tuple[str, str, np.ndarray, np.ndarray]]:
-    """``(scenario_id, track_id, traj [K, F, 2], prob [K])`` per track of the entries."""
-    for sid, _, tid, traj, prob in scenarios:
-        if worlds:
-            for track_id, track in zip(tid, traj):
-                yield sid, track_id, track, prob
-        else:
-            yield sid, tid, traj, prob
+Entry = tuple[str, str, Any, np.ndarray, np.ndarray]
+"""``(scenario_id, city, track_id, traj, prob)``: one focal track with traj [K, F, 2], or (worlds)
+a list of A scored track ids with traj [A, K, F, 2]; prob [K] (world probabilities)."""
+
+
+def entry_agents(entry: Entry, worlds: bool) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{track_id: (traj [K, F, 2], prob [K])}`` of an entry: its focal track, or (``worlds``)
+    every scored track, all with the scenario's world probabilities."""
+    _, _, tid, traj, prob = entry
+    return dict(zip(tid, ((t, prob) for t in traj))) if worlds else {tid: (traj, prob)}
+
+
+def entry_rows(scenarios: Iterable[Entry], worlds: bool) -> Iterator[tuple[str, str, np.ndarray, np.ndarray]]:
+    """``(scenario_id, track_id, traj [K, F, 2], prob [K])`` per track of the entries: the rows of
+    :func:`proin_pyg.io.av2_parquet.write_av2_parquet` (with ``worlds=worlds``)."""
+    for entry in scenarios:
+        for track_id, (traj, prob) in entry_agents(entry, worlds).items():
+            yield entry[0], track_id, traj, prob
 
 
 def _report_fallbacks(scenarios: list[tuple]) -> list[tuple[str, str, str, np.ndarray, np.ndarray]]:

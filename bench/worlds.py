@@ -1,0 +1,133 @@
+"""Joint vs marginal worlds on generated AV2-format scenes (issue 24, item 7), several seeds.
+
+    python bench/worlds.py                       # seeds 0 and 1, ~2 minutes of a core per training
+    python bench/worlds.py --seeds 0 1 2 --out bench/results/issue24-worlds.json
+
+The setting of tests/test_demo_multi.py: 100 generated scenes (data seed 0: 80 train, 10 val),
+scenes that keep every scored agent, hidden 16, ``zero_init_residual``, Adam at 1e-2, batch 8,
+500 steps over one fixed shuffled order of the train batches, one thread. Per seed (the torch seed
+of the initialisation and of that order), three arms scored with the av2 world metrics at K = 6
+(:func:`proin_pyg.metrics_multi.world_scores`) on the generated val split:
+
+* ``joint``: the joint decoder (``ProIn(joint_worlds=True)``, :class:`~proin_pyg.losses.WorldLoss`);
+* ``marginal``: the single-agent model (``ProIn()``, :class:`~proin_pyg.losses.ProInLoss`), its
+  modes taken as worlds by index (world k = mode k of every scored agent, probability the scored
+  agents' mean; :func:`proin_pyg.worlds.world_probabilities`);
+* ``constant velocity``: every scored agent at its last velocity, one world (no training, no seed).
+
+Prints a markdown table (per seed, the mean, and the paired difference joint − marginal of each
+metric, :func:`proin_pyg.paired.paired`) and writes the figures as JSON (``--out``, atomically).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch_geometric.loader import DataLoader
+
+from proin_pyg.baselines import ConstantVelocity
+from proin_pyg.data.generated import GeneratedDataModule
+from proin_pyg.files import atomic_write_text
+from proin_pyg.losses import ProInLoss, WorldLoss
+from proin_pyg.metrics_multi import world_scores
+from proin_pyg.module import ProInModule
+from proin_pyg.nn import ProIn
+from proin_pyg.paired import paired
+
+REPO = Path(__file__).resolve().parents[1]
+METRICS = ("avgMinFDE_6", "avgMinADE_6", "actorMR_6", "avgBrierMinFDE_6")
+ARMS = ("joint", "marginal")
+
+
+def data(root: Path, num_scenes: int = 100) -> GeneratedDataModule:
+    """The generated AV2 scenes of the slow test (data seed 0), processed under ``root``."""
+    dm = GeneratedDataModule(format="av2", root=str(root / "gen"), num_scenes=num_scenes, seed=0, batch_size=8,
+                             processed_root=str(root / "processed"), flip_p=0.0, mask_p=0.0,
+                             test_split="val", dataset_kwargs={"keep_scored": True})
+    dm.prepare_data()
+    dm.setup("fit")
+    return dm
+
+
+def train_arm(dm: GeneratedDataModule, arm: str, seed: int, steps: int, hidden: int = 16) -> ProInModule:
+    """``steps`` Adam steps (1e-2) of the arm's network from torch seed ``seed`` (module docstring)."""
+    torch.manual_seed(seed)
+    joint = arm == "joint"
+    net = ProIn(**dm.network_args(), hidden=hidden, joint_worlds=joint, zero_init_residual=True)
+    module = ProInModule(net, loss=WorldLoss() if joint else ProInLoss(), multi_agent=True)
+    opt = torch.optim.Adam(module.parameters(), lr=1e-2)
+    train = list(DataLoader(dm.dataset("train"), batch_size=8, shuffle=True))  # one order, every epoch
+    module.train()
+    for step in range(steps):
+        opt.zero_grad()
+        module.training_step(train[step % len(train)], 0).backward()
+        opt.step()
+    return module.eval()
+
+
+def run(root: Path, seeds: list[int], steps: int) -> dict[str, Any]:
+    """``{'setting', 'constant_velocity': {metric: value}, 'seeds': {seed: {arm: {metric: value}}}}``."""
+    dm = data(root)
+    val = list(DataLoader(dm.dataset("val"), batch_size=8))
+    scored = sum(int(b["agent"].is_scored.sum()) for b in val)
+    cv = world_scores(ProInModule(ConstantVelocity(future_steps=60), multi_agent=True).predict_modes, val)
+    out: dict[str, Any] = {"setting": {"scenes": 100, "val_scenes": len(dm.dataset("val")), "val_scored": scored,
+                                       "hidden": 16, "steps": steps, "lr": 1e-2, "batch": 8},
+                           "constant_velocity": {m: cv[m] for m in METRICS}, "seeds": {}}
+    for seed in seeds:
+        for arm in ARMS:
+            start = time.perf_counter()
+            scores = world_scores(train_arm(dm, arm, seed, steps).predict_modes, val)
+            row = {m: scores[m] for m in METRICS} | {"train_s": time.perf_counter() - start}
+            out["seeds"].setdefault(str(seed), {})[arm] = row
+            print(f"seed {seed} {arm}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()), flush=True)
+    return out
+
+
+def table(result: dict[str, Any]) -> str:
+    """The markdown table of :func:`run`'s result: per seed, mean, paired joint − marginal."""
+    seeds = sorted(result["seeds"], key=int)
+    lines = ["| generated val | " + " | ".join(METRICS) + " |", "|---" * (len(METRICS) + 1) + "|",
+             "| constant-velocity world | " + " | ".join(f"{result['constant_velocity'][m]:.3f}" for m in METRICS)
+             + " |"]
+    for arm in ARMS:
+        for seed in seeds:
+            lines.append(f"| {arm}, seed {seed} | "
+                         + " | ".join(f"{result['seeds'][seed][arm][m]:.3f}" for m in METRICS) + " |")
+        means = [sum(result["seeds"][s][arm][m] for s in seeds) / len(seeds) for m in METRICS]
+        lines.append(f"| **{arm}, mean** | " + " | ".join(f"**{v:.3f}**" for v in means) + " |")
+    if len(seeds) >= 2:
+        diffs = [paired([result["seeds"][s]["joint"][m] - result["seeds"][s]["marginal"][m] for s in seeds])
+                 for m in METRICS]
+        lines.append(f"| joint − marginal, {len(seeds)} pairs: mean ± sd [95 %] | "
+                     + " | ".join(f"{p.mean:+.3f} ± {p.std:.3f} [{p.low:+.2f}, {p.high:+.2f}]" for p in diffs) + " |")
+        lines.append("| detectable at 80 % power; verdict | "
+                     + " | ".join(f"≥ {p.detectable:.2f}; " + ("undetermined" if p.low <= 0.0 <= p.high else p.verdict)
+                                  for p in diffs) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--root", type=Path, default=REPO / "data" / "bench" / "worlds",
+                        help="where the generated scenes are written and processed")
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "issue24-worlds.json")
+    args = parser.parse_args(argv)
+    warnings.filterwarnings("ignore", message=".*self.trainer. reference")  # training_step's logs, no Trainer
+    torch.set_num_threads(1)  # the setting of the slow test (tests/graphs.one_thread)
+    result = run(args.root, args.seeds, args.steps)
+    atomic_write_text(args.out, json.dumps(result, indent=1) + "\n")
+    print(table(result))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
