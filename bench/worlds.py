@@ -2,6 +2,7 @@
 
     python bench/worlds.py                       # seeds 0 and 1, ~2 minutes of a core per training
     python bench/worlds.py --seeds 0 1 2 --out bench/results/issue24-worlds.json
+    python bench/worlds.py --cost                # CPU time of a training step on the real AV2 samples
 
 The setting of tests/test_demo_multi.py: 100 generated scenes (data seed 0: 80 train, 10 val),
 scenes that keep every scored agent, hidden 16, ``zero_init_residual``, Adam at 1e-2, batch 8,
@@ -17,11 +18,18 @@ of the initialisation and of that order), three arms scored with the av2 world m
 
 Prints a markdown table (per seed, the mean, and the paired difference joint − marginal of each
 metric, :func:`proin_pyg.paired.paired`) and writes the figures as JSON (``--out``, atomically).
+
+``--cost``: the process CPU time of one training step (forward + backward + Adam, one thread,
+hidden 128, the paper's AV2 network) on the 16 real AV2 train samples in one batch, for the
+single-agent model on its default 100 m crop, the single-agent model and the joint decoder on
+``keep_scored`` scenes: what the multi-agent task costs beside the single-agent one (the second
+fastest of 4 steps after a warm-up one).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import warnings
 from pathlib import Path
@@ -31,15 +39,17 @@ import torch
 from torch_geometric.loader import DataLoader
 
 from proin_pyg.baselines import ConstantVelocity
+from proin_pyg.data import ScenarioDataModule
 from proin_pyg.data.generated import GeneratedDataModule
 from proin_pyg.files import atomic_write_text
 from proin_pyg.losses import ProInLoss, WorldLoss
 from proin_pyg.metrics_multi import world_scores
 from proin_pyg.module import ProInModule
 from proin_pyg.nn import ProIn
-from proin_pyg.paired import paired
+from proin_pyg.paired import Paired, paired
 
 REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("PROIN_SHARED_DATA", REPO.parent / "shared" / "data"))
 METRICS = ("avgMinFDE_6", "avgMinADE_6", "actorMR_6", "avgBrierMinFDE_6")
 ARMS = ("joint", "marginal")
 
@@ -107,9 +117,43 @@ def table(result: dict[str, Any]) -> str:
         lines.append(f"| joint − marginal, {len(seeds)} pairs: mean ± sd [95 %] | "
                      + " | ".join(f"{p.mean:+.3f} ± {p.std:.3f} [{p.low:+.2f}, {p.high:+.2f}]" for p in diffs) + " |")
         lines.append("| detectable at 80 % power; verdict | "
-                     + " | ".join(f"≥ {p.detectable:.2f}; " + ("undetermined" if p.low <= 0.0 <= p.high else p.verdict)
-                                  for p in diffs) + " |")
+                     + " | ".join(_verdict(p) for p in diffs) + " |")
     return "\n".join(lines)
+
+
+def step_costs(root: Path) -> list[tuple[str, int, int, float]]:
+    """(arm, agents, lane nodes, CPU s per step) of the ``--cost`` arms (module docstring)."""
+    out = []
+    for arm, keep, joint in (("single-agent, 100 m crop", False, False),
+                             ("single-agent, keep_scored", True, False), ("joint, keep_scored", True, True)):
+        dm = ScenarioDataModule(dataset_class="Argoverse2Dataset", root=str(SHARED / "argoverse2"), batch_size=16,
+                                dilations=[1, 2, 4, 8], processed_root=str(root / f"real{int(keep)}"), flip_p=0.0,
+                                mask_p=0.0, process_workers=0, dataset_kwargs={"keep_scored": True} if keep else {})
+        dm.setup("fit")
+        batch = next(iter(DataLoader(dm.dataset("train"), batch_size=16)))
+        torch.manual_seed(0)
+        net = ProIn(**dm.network_args(), hidden=128, joint_worlds=joint)
+        module = ProInModule(net, loss=WorldLoss() if joint else ProInLoss(), multi_agent=True)
+        opt = torch.optim.Adam(module.parameters(), lr=1e-3)
+        times = []
+        for _ in range(5):
+            start = time.process_time()
+            opt.zero_grad()
+            module.training_step(batch, 0).backward()
+            opt.step()
+            times.append(time.process_time() - start)
+        out.append((arm, batch["agent"].num_nodes, batch["lane"].num_nodes, sorted(times[1:])[1]))
+        print(f"{arm}: {out[-1][1]} agents, {out[-1][2]} lane nodes, {out[-1][3]:.3f} CPU s per step "
+              f"of 16 scenes", flush=True)
+    return out
+
+
+def _verdict(p: Paired) -> str:
+    """The detectable effect and the verdict of a paired summary; equal differences (sd 0, e.g. one
+    discrete count repeated) give a zero-width interval, which determines nothing."""
+    if p.std == 0.0:
+        return "no spread (equal differences): no interval"
+    return f"≥ {p.detectable:.2f}; " + ("undetermined" if p.low <= 0.0 <= p.high else p.verdict)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,9 +163,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", type=Path, default=REPO / "data" / "bench" / "worlds",
                         help="where the generated scenes are written and processed")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "issue24-worlds.json")
+    parser.add_argument("--cost", action="store_true", help="CPU time per training step on the real AV2 samples")
+    parser.add_argument("--report", action="store_true", help="print the table of the --out file, train nothing")
     args = parser.parse_args(argv)
+    if args.report:
+        print(table(json.loads(args.out.read_text())))
+        return 0
     warnings.filterwarnings("ignore", message=".*self.trainer. reference")  # training_step's logs, no Trainer
     torch.set_num_threads(1)  # the setting of the slow test (tests/graphs.one_thread)
+    if args.cost:
+        costs = step_costs(args.root)
+        for arm, _, _, seconds in costs:
+            print(f"{arm}: {seconds / costs[0][3]:.2f}x the first arm's step")
+        return 0
     result = run(args.root, args.seeds, args.steps)
     atomic_write_text(args.out, json.dumps(result, indent=1) + "\n")
     print(table(result))

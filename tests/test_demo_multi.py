@@ -57,4 +57,5 @@ def _train_and_compare(dm: GeneratedDataModule) -> None:
     # measured (torch CPU, 10 val scenes, 42 scored agents): constant velocity 7.36 m
     # (avgMinADE_6 3.02, actorMR_6 0.405), joint decoder 6.72 m (2.78, 0.405); on the way 8.81 m
     # at 300 steps, 6.69 at 350, 7.38 at 450: a short, noisy training, above the baseline from ~350
+    # (torch seed 1 of the same setting ends at 13.1 m, far above it: bench/README.md, bench/worlds.py)
     assert joint["avgMinFDE_6"] < baseline["avgMinFDE_6"], (joint, baseline)
