@@ -6,6 +6,7 @@ agent alone. Checked against the scenario files themselves (pyarrow: the tracks 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import lightning.pytorch as pl
@@ -122,6 +123,10 @@ def test_forecast_with_a_joint_checkpoint_writes_every_scored_agents_worlds(av2_
             np.testing.assert_allclose(agents[track]["probabilities"], want["prob"].numpy(), atol=1e-6)
             np.testing.assert_allclose(agents[track]["trajectories"], traj, atol=1e-3)
     assert several >= 3  # scenes with several scored agents (real val: 1 to 10 each)
+    png = tmp_path / "worlds.png"  # --plot draws the worlds
+    assert main_forecast(["--ckpt", str(tmp_path / "model.ckpt"), "--scenario", str(folders[0]),
+                          "--plot", str(png)]) == 0
+    assert png.stat().st_size > 10_000
 
 
 @pytest.mark.slow
@@ -142,3 +147,19 @@ def test_forecast_with_a_single_agent_checkpoint_writes_the_focal_agent_alone(av
         prob, traj = rows[sid][focal]
         np.testing.assert_allclose(prob, want["prob"].numpy(), atol=1e-6)  # float32 sums to 1 within that
         np.testing.assert_allclose(traj, want["traj"].numpy(), atol=1e-3)  # k by k, unranked
+
+
+def test_a_parquet_out_that_is_a_scenario_file_is_refused_before_loading(av2_root: Path, tmp_path: Path,
+                                                                         capsys) -> None:
+    folders = []
+    for name in sorted(p.name for p in (av2_root / "val").iterdir())[:2]:  # copies: nothing shared at risk
+        folders.append(tmp_path / name)
+        shutil.copytree(av2_root / "val" / name, folders[-1])
+    target = next(folders[1].glob("scenario_*.parquet"))
+    before = target.read_bytes()
+    with pytest.raises(SystemExit):
+        main_forecast(["--ckpt", str(tmp_path / "missing.ckpt"), "--scenario", *map(str, folders),
+                       "--out", str(target)])
+    err = capsys.readouterr().err
+    assert f"--out {target} is a file of the input scenario" in err and "overwrite that input" in err
+    assert target.read_bytes() == before
