@@ -32,6 +32,9 @@ trainer:
       init_args: {filename: last, save_top_k: 1, dirpath: runs/demo/checkpoints}
     - class_path: proin_pyg.viz.PlotCallback
       init_args: {every_n_epochs: 1, num_scenes: 2}
+    # where the time went (generation, processing, epochs, validation, test, plots): printed at
+    # the end, written to logs/version_N/timing.json
+    - class_path: proin_pyg.timing.RunTimer
 # how the network runs, not what it is (proin_pyg.execution.Execution; docs/performance.md)
 execution:
   kernels: auto  # fused on CPU, reference (plain PyG layers) elsewhere

@@ -24,6 +24,7 @@ from lightning.pytorch import LightningDataModule, LightningModule
 from jsonargparse import ActionYesNo, Namespace
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
+from proin_pyg import timing
 from proin_pyg.cli_checkpoint import (NETWORK, apply_checkpoint_network, move_outputs, pop_option,
                                       resolve_ckpt_path, typed_options)
 from proin_pyg.execution import EXECUTION, Execution, ExecutionOptionWarning, migrate_argv, migrate_config
@@ -149,6 +150,7 @@ class ProInCLI(LightningCLI):
         self._print_outputs("predict")
 
     def _print_outputs(self, subcommand: str) -> None:
+        timing.report(self.trainer)  # where the time went (a RunTimer callback configured: conf/demo.yaml)
         if self.trainer.is_global_zero:
             lines = output_lines(self.trainer, self.model, subcommand)
             print(f"\n{subcommand}: outputs\n" + "\n".join(f"  {line}" for line in lines))
@@ -197,6 +199,8 @@ def output_lines(trainer: Any, module: Any, subcommand: str) -> list[str]:
                 if cb.json_dir:
                     lines.append(f"submission JSON files: {cb.json_dir}")
     if trainer.loggers and trainer.log_dir:
+        if (Path(trainer.log_dir) / timing.TIMING_FILE).is_file():
+            lines.append(f"timing: {Path(trainer.log_dir) / timing.TIMING_FILE}")
         lines.append(f"logs: {trainer.log_dir}")
     return lines or ["none (no checkpoint callback, logger or writer is configured)"]
 

@@ -40,6 +40,7 @@ from torch_geometric.data import HeteroData
 
 from proin_pyg.scenario_names import scenario_names
 from proin_pyg.files import atomic_path, atomic_write_text, output_file
+from proin_pyg.timing import phase
 from proin_pyg.metrics import format_branch_table, forecasting_metrics, non_finite_forecasts
 
 log = logging.getLogger(__name__)
@@ -260,7 +261,8 @@ def write_scenarios(rows: Sequence[Sequence[Any]], folder: Path, model: torch.nn
     path = write_csv(rows, folder / CSV_NAME, extra_columns, int_columns)
     print(f"per-scenario results written to {path}")
     try:
-        paths = plot_extremes(model, loader, rows, num_plots, folder / PLOT_DIR, device, trainer, worlds)
+        with phase(trainer, "plots"):
+            paths = plot_extremes(model, loader, rows, num_plots, folder / PLOT_DIR, device, trainer, worlds)
     except Exception as err:  # the metrics are written; plots must not fail the run
         warnings.warn(f"plotting the worst and best test scenes failed: {type(err).__name__}: {err}")
         return

@@ -28,6 +28,8 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 from torch_geometric.transforms import BaseTransform, Compose
 
+from proin_pyg.timing import phase
+
 from .collate import collate_scenes
 from .datasets import Argoverse1Dataset, Argoverse2Dataset, ScenarioDataset
 from .processing import SKIPPED_FILE, capped_workers
@@ -308,8 +310,9 @@ class ScenarioDataModule(L.LightningDataModule):
             if split is None:
                 raise ValueError(f"no split configured for {stage}")
             transform = self.train_transform() if stage == "train" else self.interaction_transform()
-            self.datasets[stage] = _nonempty(self.dataset_cls(**self._dataset_kwargs(split, subset, transform)),
-                                             stage)
+            with phase(self.trainer, "processing"):
+                dataset = self.dataset_cls(**self._dataset_kwargs(split, subset, transform))
+            self.datasets[stage] = _nonempty(dataset, stage)
         return self.datasets[stage]
 
     def _dataset_kwargs(self, split: str, subset: int | None, transform: BaseTransform
@@ -340,7 +343,8 @@ class ScenarioDataModule(L.LightningDataModule):
             split, subset = self._split(name)
             if split is not None and (split, subset) not in done:
                 done.add((split, subset))
-                self.dataset_cls(**self._dataset_kwargs(split, subset, None))
+                with phase(self.trainer, "processing"):
+                    self.dataset_cls(**self._dataset_kwargs(split, subset, None))
 
     def setup(self, stage: str | None = None) -> None:
         for name in _STAGE_SPLITS.get(stage, ("train", "val", "test")):

@@ -12,6 +12,8 @@ from typing import Any, Literal
 
 from tqdm.auto import tqdm
 
+from proin_pyg.timing import phase
+
 from .datamodule import ScenarioDataModule
 from .synthetic.output import MARKER, check_owned
 
@@ -89,7 +91,8 @@ class GeneratedDataModule(ScenarioDataModule):
                 raise ValueError(f"{root} holds generated scenarios made with {found}, not "
                                  f"{self.generated_args()}: delete the folder or choose another root")
             return root
-        with tqdm(total=self.num_scenes, desc=f"generating {self.format} scenarios", unit="scene") as bar:
+        with phase(self.trainer, "generation"), \
+                tqdm(total=self.num_scenes, desc=f"generating {self.format} scenarios", unit="scene") as bar:
             generate(self.format, root, self.num_scenes, seed=self.seed, workers=self.generate_workers,
                      progress=lambda n: bar.update(n - bar.n))
         return root
