@@ -7,8 +7,12 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
+
+if TYPE_CHECKING:
+    from processed import ProcessedRoot
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -36,6 +40,30 @@ def av1_root(shared_data: Path) -> Path:
 @pytest.fixture(scope="session")
 def av2_root(shared_data: Path) -> Path:
     return shared_data / "argoverse2"
+
+
+@pytest.fixture(scope="session")
+def av1_processed(av1_root: Path, tmp_path_factory: pytest.TempPathFactory) -> "ProcessedRoot":
+    """The real AV1 samples (``forecasting_sample``, ``train``) with the shared maps, processed once
+    per session with the default options (tests/processed.py)."""
+    from processed import ProcessedRoot, linked_root
+    from proin_pyg.data import Argoverse1Dataset
+
+    splits = ("forecasting_sample", "train")
+    root = linked_root(tmp_path_factory.mktemp("av1_processed"), av1_root, splits, data_folder=True)
+    return ProcessedRoot(Argoverse1Dataset, root, splits, {"map_dir": av1_root / "map_files"})
+
+
+@pytest.fixture(scope="session")
+def av2_processed(av2_root: Path, tmp_path_factory: pytest.TempPathFactory) -> "ProcessedRoot":
+    """The real AV2 samples (``train``, ``val``, ``test``), processed once per session with the
+    default options (tests/processed.py)."""
+    from processed import ProcessedRoot, linked_root
+    from proin_pyg.data import Argoverse2Dataset
+
+    splits = ("train", "val", "test")
+    root = linked_root(tmp_path_factory.mktemp("av2_processed"), av2_root, splits, data_folder=False)
+    return ProcessedRoot(Argoverse2Dataset, root, splits)
 
 
 @pytest.fixture(scope="session")

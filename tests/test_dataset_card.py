@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 from torch_geometric.data.summary import Summary
 
-from proin_pyg.data import Argoverse1Dataset, Argoverse2Dataset, InteractionGraph, ScenarioDataset
+from processed import ProcessedRoot
+from proin_pyg.data import InteractionGraph
 
 
 SCHEMA = Path(__file__).resolve().parents[1] / "docs" / "schema.md"
@@ -26,23 +27,6 @@ def stats_table(cls: type) -> dict[str, dict[str, str]]:
     return table
 
 
-def linked(root: Path, target: Path) -> Path:
-    root.parent.mkdir(parents=True, exist_ok=True)
-    root.symlink_to(target)
-    return root
-
-
-def open_split(cls: type, shared_data: Path, tmp_path: Path, split: str) -> ScenarioDataset:
-    """A split of the shared samples through a link in a tmp root (processed files go there)."""
-    if cls is Argoverse1Dataset:
-        source = shared_data / "argoverse1"
-        linked(tmp_path / split / "data", source / split / "data")
-        return cls(tmp_path, split, map_dir=source / "map_files", transform=InteractionGraph(),
-                   log=False)
-    linked(tmp_path / split, shared_data / "argoverse2" / split)
-    return cls(tmp_path, split, transform=InteractionGraph(), log=False)
-
-
 def rows(summary: Summary) -> dict[str, str]:
     out = {"scenes": str(summary.num_graphs)}
     for node_type, stats in summary.num_nodes_per_type.items():
@@ -54,18 +38,18 @@ def rows(summary: Summary) -> dict[str, str]:
 
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:std")  # PyG's std of a one-scene split
-@pytest.mark.parametrize("cls", [Argoverse1Dataset, Argoverse2Dataset], ids=["av1", "av2"])
-def test_stats_tables_are_those_of_the_shared_samples(cls: type, shared_data: Path,
-                                                      tmp_path: Path) -> None:
-    table = stats_table(cls)
+@pytest.mark.parametrize("which", ["av1", "av2"])
+def test_stats_tables_are_those_of_the_shared_samples(which: str, request: pytest.FixtureRequest) -> None:
+    processed: ProcessedRoot = request.getfixturevalue(f"{which}_processed")  # conftest
+    table = stats_table(processed.cls)
     assert len(table) >= 2
     for split, documented in table.items():
-        ds = open_split(cls, shared_data, tmp_path, split)
+        ds = processed.dataset(split, transform=InteractionGraph())
         assert documented == rows(Summary.from_dataset(ds)), split
 
 
-def test_dataset_repr(shared_data: Path, tmp_path: Path) -> None:
-    ds = open_split(Argoverse2Dataset, shared_data, tmp_path, "val")
+def test_dataset_repr(av2_processed: ProcessedRoot) -> None:
+    ds = av2_processed.dataset("val", transform=InteractionGraph())
     assert repr(ds) == ("Argoverse2Dataset(6, split='val', T=50, F=60, dilations=(1, 2, 4, 8), "
                         f"transform={ds.transform!r})")
     text = str(ds[0])

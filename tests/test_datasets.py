@@ -24,6 +24,7 @@ from proin_pyg.data import (AV1_LANE_FEATURES, AddModeNodes, Argoverse1Dataset, 
                             build_av1_scene, decode_scene, encode_scene, load_scene, save_scene)
 
 from graphs import assert_graph_equal
+from processed import ProcessedRoot
 
 AV1_SAMPLE = ["2645", "3700", "3828", "3861", "4791"]
 
@@ -347,8 +348,8 @@ def test_storage_fallbacks_exact(av1_root: Path) -> None:
 # ---- batching / data module -------------------------------------------------------------------
 
 
-def test_batching_invariance(av1_tmp: Path, av1_root: Path) -> None:
-    ds = av1(av1_tmp, av1_root, transform=Compose([InteractionGraph(), AddModeNodes()]))
+def test_batching_invariance(av1_processed: ProcessedRoot) -> None:
+    ds = av1_processed.dataset("forecasting_sample", transform=Compose([InteractionGraph(), AddModeNodes()]))
     loader = DataLoader(ds, batch_size=3, shuffle=False)
     seen = 0
     for batch in loader:
@@ -467,14 +468,14 @@ def assert_batches_equal(ours, pyg) -> None:
     InteractionGraph(), InteractionGraph(lane_edge_attr=True),
     Compose([InteractionGraph(), AddModeNodes()]),
     Compose([InteractionGraph(), AddModeNodes(lane_mode_edges=True)])], ids=repr)
-def test_collate_scenes_equals_pyg_batching(av1_tmp: Path, av1_root: Path, av2_tmp: Path,
+def test_collate_scenes_equals_pyg_batching(av1_processed: ProcessedRoot, av2_processed: ProcessedRoot,
                                             transform) -> None:
     from torch_geometric.data import Batch
 
     from proin_pyg.data import collate_scenes
 
-    for ds in (av1(av1_tmp, av1_root, transform=transform),
-               Argoverse2Dataset(av2_tmp, "train", transform=transform, log=False)):
+    for ds in (av1_processed.dataset("forecasting_sample", transform=transform),
+               av2_processed.dataset("train", transform=transform, subset=4)):
         scenes = [ds[i] for i in range(len(ds))]
         batch = collate_scenes(scenes)
         assert_batches_equal(batch, Batch.from_data_list(scenes))
@@ -511,11 +512,11 @@ def test_collate_increments_by_hand(grad: bool) -> None:
     assert scalar[:, 0].tolist() == [1, 1, 6, 6, 6] and scalar[:, 2].tolist() == [1, 1, 6, 6, 6]
 
 
-def test_collate_scenes_in_worker_processes(av2_tmp: Path) -> None:
+def test_collate_scenes_in_worker_processes(av2_processed: ProcessedRoot) -> None:
     """Through the data module's loader with a worker (concatenation into shared memory)."""
     from torch_geometric.data import Batch
 
-    dm = ScenarioDataModule(dataset_class="av2", root=str(av2_tmp), batch_size=4, num_workers=1,
+    dm = ScenarioDataModule(dataset_class="av2", root=str(av2_processed.root), batch_size=4, num_workers=1,
                             train_split=None, test_split=None, val_split="train")
     dm.setup("validate")
     batch = next(iter(dm.val_dataloader()))

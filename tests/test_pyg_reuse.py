@@ -2,7 +2,7 @@
 on the output of the default ``InteractionGraph()``, on the real AV1 and AV2 samples."""
 from __future__ import annotations
 
-from pathlib import Path
+from typing import Any, Callable
 
 import pytest
 import torch
@@ -10,28 +10,25 @@ from torch_geometric.loader import DataLoader
 from torch_geometric.nn import GATConv, GraphSAGE, HeteroConv, to_hetero
 from torch_geometric.transforms import Compose
 
-from proin_pyg.data import (AddModeNodes, Argoverse1Dataset, Argoverse2Dataset, FlattenHistory,
-                            InteractionGraph, ScenarioDataset)
+from processed import ProcessedRoot
+from proin_pyg.data import AddModeNodes, FlattenHistory, InteractionGraph, ScenarioDataset
 
 
-def real_dataset(which: str, shared_data: Path, tmp_path: Path, transform) -> ScenarioDataset:
-    """The shared samples through links in a tmp root (the processed files go there)."""
-    root = tmp_path / which
-    if which == "av1":
-        (root / "train").mkdir(parents=True)
-        sample = shared_data / "argoverse1" / "forecasting_sample" / "data"
-        (root / "train" / "data").symlink_to(sample)
-        return Argoverse1Dataset(root, "train", map_dir=shared_data / "argoverse1" / "map_files",
-                                 transform=transform, log=False)
-    root.mkdir()
-    (root / "train").symlink_to(shared_data / "argoverse2" / "train")
-    return Argoverse2Dataset(root, "train", transform=transform, log=False, subset=6)
+@pytest.fixture()
+def real_dataset(av1_processed: ProcessedRoot, av2_processed: ProcessedRoot
+                 ) -> Callable[[str, Any], ScenarioDataset]:
+    """``(which, transform)`` -> the shared samples, processed once per session (conftest): AV1's
+    forecasting sample, AV2's first six train scenes."""
+    def make(which: str, transform: Any) -> ScenarioDataset:
+        if which == "av1":
+            return av1_processed.dataset("forecasting_sample", transform=transform)
+        return av2_processed.dataset("train", transform=transform, subset=6)
+    return make
 
 
 @pytest.mark.parametrize("which", ["av1", "av2"])
-def test_to_hetero_graphsage_trains_on_real_samples(which: str, shared_data: Path,
-                                                    tmp_path: Path) -> None:
-    ds = real_dataset(which, shared_data, tmp_path, Compose([InteractionGraph(), FlattenHistory()]))
+def test_to_hetero_graphsage_trains_on_real_samples(which: str, real_dataset) -> None:
+    ds = real_dataset(which, Compose([InteractionGraph(), FlattenHistory()]))
     batch = next(iter(DataLoader(ds, batch_size=len(ds))))
     node_types, edge_types = batch.metadata()
     assert node_types == ["agent", "lane"]
@@ -65,9 +62,8 @@ def test_to_hetero_graphsage_trains_on_real_samples(which: str, shared_data: Pat
     assert any("convs.0" in name and "lane__to__agent" in name for name in changed)
 
 
-def test_flatten_history_is_step_major_and_keeps_the_schema_x(shared_data: Path,
-                                                              tmp_path: Path) -> None:
-    ds = real_dataset("av1", shared_data, tmp_path, InteractionGraph())
+def test_flatten_history_is_step_major_and_keeps_the_schema_x(real_dataset) -> None:
+    ds = real_dataset("av1", InteractionGraph())
     data = ds[0]
     flat = FlattenHistory()(data)
     x = data["agent"].x  # the input keeps its [N, T, 3] history
@@ -76,10 +72,8 @@ def test_flatten_history_is_step_major_and_keeps_the_schema_x(shared_data: Path,
     assert torch.equal(flat["lane"].x, data["lane"].x)
 
 
-def test_lane_edge_attr_and_heteroconv_with_edge_features(shared_data: Path,
-                                                          tmp_path: Path) -> None:
-    ds = real_dataset("av2", shared_data, tmp_path,
-                      Compose([InteractionGraph(lane_edge_attr=True), FlattenHistory()]))
+def test_lane_edge_attr_and_heteroconv_with_edge_features(real_dataset) -> None:
+    ds = real_dataset("av2", Compose([InteractionGraph(lane_edge_attr=True), FlattenHistory()]))
     batch = next(iter(DataLoader(ds, batch_size=3)))
     pos = {"agent": batch["agent"].pos, "lane": batch["lane"].pos}
     for (src, rel, dst) in batch.edge_types:  # every relation: edge_attr = source - target
@@ -96,24 +90,23 @@ def test_lane_edge_attr_and_heteroconv_with_edge_features(shared_data: Path,
     out["agent"].sum().backward()
 
 
-def test_mode_nodes_only_from_their_transform(shared_data: Path, tmp_path: Path) -> None:
-    ds = real_dataset("av1", shared_data, tmp_path, InteractionGraph())
+def test_mode_nodes_only_from_their_transform(real_dataset) -> None:
+    ds = real_dataset("av1", InteractionGraph())
     data = ds[0]
     assert "mode" not in data.node_types
     moded = AddModeNodes(num_modes=6)(data)
     assert moded["mode"].num_nodes == 6 * data["agent"].num_nodes
 
 
-def test_proin_needs_no_mode_nodes(shared_data: Path, tmp_path: Path) -> None:
+def test_proin_needs_no_mode_nodes(av1_processed: ProcessedRoot) -> None:
     """The data module's mode nodes (num_modes > 0) only let ProIn check K: same output without."""
     from proin_pyg.data import ScenarioDataModule
     from proin_pyg.nn import ProIn
 
-    real_dataset("av1", shared_data, tmp_path, None)  # the tmp root with linked samples
-    maps = str(shared_data / "argoverse1" / "map_files")
+    maps = str(av1_processed.kwargs["map_dir"])
     batches = []
     for k in (6, 0):
-        dm = ScenarioDataModule(root=str(tmp_path / "av1"), map_dir=maps, val_split="train",
+        dm = ScenarioDataModule(root=str(av1_processed.root), map_dir=maps, val_split="forecasting_sample",
                                 train_split=None, test_split=None, num_modes=k, batch_size=5)
         dm.setup("validate")
         batches.append(next(iter(dm.val_dataloader())))

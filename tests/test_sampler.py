@@ -10,6 +10,7 @@ import pytest
 
 import proin_pyg.data.datasets as datasets_mod
 import proin_pyg.data.processing as processing
+from processed import ProcessedRoot
 from proin_pyg.data import ScenarioDataModule
 from proin_pyg.data.sampler import BudgetBatchSampler
 
@@ -48,8 +49,10 @@ def av2_small(tmp_path: Path, av2_root: Path) -> Path:
     return root
 
 
-def test_datamodule_budget_bounds_every_train_batch(av2_small: Path) -> None:
-    dm = ScenarioDataModule(dataset_class="av2", root=str(av2_small), batch_size=6, num_modes=6,
+def test_datamodule_budget_bounds_every_train_batch(av2_processed: ProcessedRoot) -> None:
+    # the first 6 train and 2 val scenes of the real samples, processed once per session (conftest)
+    small = dict(root=str(av2_processed.root), train_subset=6, val_subset=2)
+    dm = ScenarioDataModule(dataset_class="av2", **small, batch_size=6, num_modes=6,
                             test_split=None, max_nodes=1500, flip_p=0.0, mask_p=0.0)
     dm.setup("fit")
     ds = dm.dataset("train")
@@ -59,8 +62,7 @@ def test_datamodule_budget_bounds_every_train_batch(av2_small: Path) -> None:
     for batch in batches:
         nodes = batch["lane"].num_nodes + 7 * batch["agent"].num_nodes  # agents + 6 modes each
         assert batch.num_graphs == 1 or nodes <= 1500
-    fixed = ScenarioDataModule(dataset_class="av2", root=str(av2_small), batch_size=6,
-                               test_split=None)
+    fixed = ScenarioDataModule(dataset_class="av2", **small, batch_size=6, test_split=None)
     fixed.setup("fit")
     assert [b.num_graphs for b in fixed.train_dataloader()] == [6]
 

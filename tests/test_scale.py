@@ -6,7 +6,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from proin_pyg.data import Argoverse1Dataset, Argoverse2Dataset
+from processed import ProcessedRoot
+from proin_pyg.data import Argoverse1Dataset
 
 
 def _scan(ds, idx: int) -> str:
@@ -51,8 +52,8 @@ def test_opening_names_each_input_once(generated_root: Path, tmp_path: Path, mon
     assert len(names) == len(ds._raw)  # once per input, not once per use
 
 
-def test_raw_path_av2_and_subsets(av2_root: Path, tmp_path: Path) -> None:
-    ds = Argoverse2Dataset(av2_root, "train", processed_root=tmp_path, log=False)
+def test_raw_path_av2_and_subsets(av2_processed: ProcessedRoot) -> None:
+    ds = av2_processed.dataset("train")
     assert [ds.raw_path(i) for i in range(len(ds))] == [_scan(ds, i) for i in range(len(ds))]
     sub = ds[1:]  # a PyG subset keeps indexing the dataset's own scenes
     assert sub.raw_path(0) == ds.raw_path(0)
