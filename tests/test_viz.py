@@ -272,3 +272,15 @@ def test_callback_and_files_keep_names_from_data_inside_their_folder(tmp_path):
     with pytest.raises(ValueError, match="not a plain file name"):
         viz.plot_scene_files([_scene("/tmp/escaped-abs")], [traj], [prob], tmp_path / "files")
     assert not list(tmp_path.rglob("escaped*")) and not list(__import__("pathlib").Path("/tmp").glob("escaped-abs*"))
+
+
+@pytest.mark.parametrize("every, last, plotted", [
+    (1, False, [1, 2, 3, 4, 5, 6, 7, 8]), (3, False, [3, 6]), (0, False, []),
+    (0, True, [8]), (3, True, [3, 6, 8])])
+def test_plot_callback_epochs(every: int, last: bool, plotted: list[int]) -> None:
+    """Issue 27: ``every_n_epochs: 0, last_epoch: true`` plots once, after the last of 8 epochs."""
+    from types import SimpleNamespace
+
+    cb = viz.PlotCallback(every_n_epochs=every, last_epoch=last)
+    due = [e + 1 for e in range(8) if cb.due(SimpleNamespace(current_epoch=e, max_epochs=8))]
+    assert due == plotted

@@ -16,6 +16,7 @@ from typing import Any, Optional
 import lightning.pytorch as pl
 
 from proin_pyg.files import plain_name
+from proin_pyg.timing import phase
 from proin_pyg.viz.draw import _scenario_id
 from proin_pyg.viz.outputs import log_figures, network_outputs, plot_scene_outputs, scene_outputs
 
@@ -23,8 +24,9 @@ __all__ = ["PlotCallback"]
 
 
 class PlotCallback(pl.Callback):
-    """Every ``every_n_epochs`` validation epochs, plot the focal predictions (head 0) of the
-    first ``num_scenes`` scenes of the first validation batch (a multi-agent module,
+    """Every ``every_n_epochs`` validation epochs (with ``last_epoch`` also that of the last training
+    epoch: ``every_n_epochs: 0, last_epoch: true`` plots once, at the end), plot the focal
+    predictions (head 0) of the first ``num_scenes`` scenes of the first validation batch (a multi-agent module,
     ``multi_agent=True``: the worlds of every scored agent, :func:`proin_pyg.viz.draw.plot_worlds`).
 
     PNGs go to ``out_dir`` (default ``<logger.log_dir>/plots``) as
@@ -35,11 +37,19 @@ class PlotCallback(pl.Callback):
     """
 
     def __init__(self, every_n_epochs: int = 1, num_scenes: int = 2,
-                 out_dir: Optional[str] = None) -> None:
+                 out_dir: Optional[str] = None, last_epoch: bool = False) -> None:
         super().__init__()
         self.every_n_epochs = every_n_epochs
         self.num_scenes = num_scenes
         self.out_dir = out_dir
+        self.last_epoch = last_epoch
+
+    def due(self, trainer: pl.Trainer) -> bool:
+        """Whether this validation epoch plots: every ``every_n_epochs``-th (0: none), and with
+        ``last_epoch`` the one of the trainer's last epoch (``max_epochs``)."""
+        epoch = trainer.current_epoch + 1
+        last = self.last_epoch and trainer.max_epochs is not None and epoch >= trainer.max_epochs
+        return last or (self.every_n_epochs > 0 and epoch % self.every_n_epochs == 0)
 
     def _loader(self, trainer: pl.Trainer) -> Any:
         dm = getattr(trainer, "datamodule", None)
@@ -57,10 +67,11 @@ class PlotCallback(pl.Callback):
     def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if trainer.sanity_checking or not trainer.is_global_zero:
             return
-        if self.every_n_epochs <= 0 or (trainer.current_epoch + 1) % self.every_n_epochs:
+        if not self.due(trainer):
             return
         try:
-            self._plot(trainer, pl_module)
+            with phase(trainer, "plots"):
+                self._plot(trainer, pl_module)
         except Exception as err:  # plotting must never kill a training run
             warnings.warn(f"PlotCallback failed: {type(err).__name__}: {err}")
 
