@@ -30,8 +30,9 @@ trainer:
     # last.ckpt after every epoch (for --ckpt_path last); the callback above keeps the best only
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args: {filename: last, save_top_k: 1, dirpath: runs/demo/checkpoints}
+    # the validation plots once, after the last epoch (every epoch cost ~9 % of the run; timing.json)
     - class_path: proin_pyg.viz.PlotCallback
-      init_args: {every_n_epochs: 1, num_scenes: 2}
+      init_args: {every_n_epochs: 0, last_epoch: true, num_scenes: 2}
     # where the time went (generation, processing, epochs, validation, test, plots): printed at
     # the end, written to logs/version_N/timing.json
     - class_path: proin_pyg.timing.RunTimer
@@ -61,6 +62,8 @@ data:
     root: data/synthetic/av1
     num_scenes: 1250
     seed: 0
+    generate_workers: 2   # capped by the usable CPUs; the files do not depend on it
+    process_workers: 2
     batch_size: 16
     num_workers: 1
     test_split: val

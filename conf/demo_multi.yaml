@@ -30,6 +30,7 @@ trainer:
       init_args: {every_n_epochs: 1, num_scenes: 2}
     - class_path: proin_pyg.io.prediction_writer.SubmissionWriter
       init_args: {format: av2, output: runs/demo_multi/submission/demo_multi.parquet}
+    - class_path: proin_pyg.timing.RunTimer  # where the time went: logs/version_N/timing.json
 model:
   init_args:
     model:
