@@ -30,7 +30,7 @@ trainer:
     # last.ckpt after every epoch (for --ckpt_path last); the callback above keeps the best only
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args: {filename: last, save_top_k: 1, dirpath: runs/demo/checkpoints}
-    # the validation plots once, after the last epoch (every epoch cost ~9 % of the run; timing.json)
+    # the validation plots once, after the last epoch (every epoch: 5 % of the run's CPU; timing.json)
     - class_path: proin_pyg.viz.PlotCallback
       init_args: {every_n_epochs: 0, last_epoch: true, num_scenes: 2}
     # where the time went (generation, processing, epochs, validation, test, plots): printed at
