@@ -100,13 +100,17 @@ class MapEncoder(nn.Module):
         Returns:
             lane features [L, hidden] and the fusion attention weights (list of [E, hidden]).
         """
+        m = self.lane_inputs(lane_x)
+        weights: list[Tensor] = []
+        if self.fusion is not None:
+            m, weights = self.fusion(agent_feat, m, a2l_index, a2l_attr, return_attention)
+        return self.convs(m, lane_index, lane_type), weights
+
+    def lane_inputs(self, lane_x: Tensor) -> Tensor:
+        """ReLU of the three input MLPs' sum, per lane: [L, 4 + A] -> [L, hidden] (rows independent)."""
         if lane_x.size(1) != 4 + self.lane_attr_dim:
             raise ValueError(f"lane x has {lane_x.size(1)} columns, expected {4 + self.lane_attr_dim}")
         m = self.centre(lane_x[:, 2:4]) + self.shape(lane_x[:, 0:2])
         if self.attr is not None:
             m = m + self.attr(lane_x[:, 4:])
-        m = F.relu(m)
-        weights: list[Tensor] = []
-        if self.fusion is not None:
-            m, weights = self.fusion(agent_feat, m, a2l_index, a2l_attr, return_attention)
-        return self.convs(m, lane_index, lane_type), weights
+        return F.relu(m)

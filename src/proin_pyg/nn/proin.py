@@ -15,7 +15,7 @@ from .encoders import AgentEncoder, MapEncoder
 from .heads import Decoder, DetachScores, detach_scores_mode, mode_softmax
 from .interaction import InteractionBlock, layer_factory, layer_path, repeat_targets
 from .joint import JointDecoder, WorldGraph, world_graph
-from .kernels import KERNELS, check_kernels, set_backend  # the one selection point of nn/
+from .kernels import KERNELS, check_kernels, receptive, set_backend  # the one selection point of nn/
 from .laneconv import concat_relations, lane_relations
 
 AttentionDict = dict[str, list[tuple[Tensor, Tensor]]]
@@ -251,9 +251,16 @@ class ProIn(nn.Module):
 
         a = self.agent_encoder(agent_x, agent_type if self.num_agent_types > 0 else None)
         lane_index, lane_type = concat_relations(lane_edges)
-        m, w = self.map_encoder(lane_x, a, a2l_index, a2l_attr, lane_index.to(apos.device),
-                                lane_type.to(apos.device), want_att)
-        record("a2l", a2l_index, w)
+        lane_index, lane_type = lane_index.to(apos.device), lane_type.to(apos.device)
+        pruned = None
+        if receptive.applies(self.map_encoder.convs, lane_x, want_att):  # fused inference
+            pruned = receptive.needed_lanes_map_encoder(self.map_encoder, lane_x, a, a2l_index, a2l_attr,
+                                                        lane_index, lane_type, l2a_index, l2m)
+        if pruned is not None:  # only the lanes the output reads (nn/kernels/receptive.py)
+            m, l2a_index, l2m = pruned
+        else:
+            m, w = self.map_encoder(lane_x, a, a2l_index, a2l_attr, lane_index, lane_type, want_att)
+            record("a2l", a2l_index, w)
 
         if self.m2a_e is not None:
             a, w = self.m2a_e(m, a, l2a_index, l2a_attr, want_att)

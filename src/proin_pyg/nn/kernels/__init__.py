@@ -33,10 +33,11 @@ from torch import nn
 from .base import FUSED, KERNELS, check_kernels, reference_class, register_fused, use_fused
 from .interaction import FusedInteractionBlock, FusedInteractionConv, interaction, interaction_block
 from .laneconv import FusedLaneConv, FusedLaneConvs, lane_conv, lane_convs
+from . import receptive  # noqa: E402 - the needed-lanes map encoder of fused inference
 
 __all__ = ["FUSED", "KERNELS", "FusedInteractionBlock", "FusedInteractionConv", "FusedLaneConv",
            "FusedLaneConvs", "backend_of", "check_kernels", "interaction", "interaction_block",
-           "lane_conv", "lane_convs", "reference_class", "register_fused", "set_backend",
+           "lane_conv", "lane_convs", "receptive", "reference_class", "register_fused", "set_backend",
            "set_kernels", "use_fused"]
 
 for _twin in (FusedInteractionConv, FusedInteractionBlock, FusedLaneConv, FusedLaneConvs):
