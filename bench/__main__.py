@@ -6,6 +6,11 @@ the reference figure of issue 7 (LaneGCN, HiVT and QCNet on the same kind of mac
 target, then AV1 and AV2 with each network backend side by side (``Execution(kernels=...)``:
 reference, fused, auto; plus ``torch.compile`` of the reference). About 10 minutes on 2 cores.
 
+``python -m bench --only latency [--iters 40]``: batch-1 latency per runtime (torch eager reference
+and fused, ``torch.compile``, onnxruntime) on one real AV1 and one real AV2 scene, interleaved, at
+1 and 2 threads, and where the time goes (bench/latency.py; about 2 minutes on an idle 2-core
+machine); the suite prints the same tables at its end.
+
 ``python -m bench scale [--sizes 1000,5000,25000] [--full]``: processing and reopening costs in
 the split's size on generated AV1 scenes (bench/scale.py).
 """
@@ -21,6 +26,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import data as data_bench  # noqa: E402
+import latency as latency_bench  # noqa: E402
 import model as model_bench  # noqa: E402
 
 BACKEND_PRESETS = ("AV1 full", "AV2 full")  #: presets run with every backend side by side
@@ -77,7 +83,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeat", type=int, default=20, help="copies of each real scene set (data)")
     parser.add_argument("--iters", type=int, default=5, help="timed iterations (network)")
+    parser.add_argument("--only", choices=["latency"], default=None,
+                        help="latency: only the batch-1 latency tables (bench/latency.py)")
+    parser.add_argument("--latency-iters", type=int, default=40, help="interleaved rounds (latency)")
     args = parser.parse_args()
+    if args.only == "latency":
+        latency_bench.main(["--iters", str(args.latency_iters)])
+        return
     model_bench.keep_freed_memory()
     data_rows = data_bench.collect(SHARED, args.repeat, epochs=5)
     model_rows = model_bench.collect(threads=2, iters=args.iters, batch_size=32, real=str(SHARED))
@@ -102,6 +114,7 @@ def main() -> None:
     for r in data_rows:
         print(f"\n{r['dataset'].upper()} processing, 1 worker, e2e scenes/s of each run: "
               f"{', '.join(f'{x:.1f}' for x in r['e2e1_all'])}", end="")
+    latency_bench.main(["--iters", str(args.latency_iters)])
     print("\n\nreferences: LaneGCN (AV1 processing, training, inference, 700 MB city map), QCNet (AV2 "
           "processing), HiVT/QCNet (192 KB per scene); 2-core CPU, 2 threads, torch 2.13 CPU")
 

@@ -41,8 +41,9 @@ def test_lane_conv_rows_are_the_layers_rows():
     torch.testing.assert_close(rows, full[keep], rtol=0, atol=1e-6)
 
 
-def _scene(lanes: int = 400, seed: int = 3):
-    return random_scene(num_agents=5, num_lanes=lanes, seed=seed)
+def _scene(lanes: int = 600, seed: int = 3):
+    """A map larger than the agents' reach (about a third of the lanes read, as on AV1)."""
+    return random_scene(num_agents=2, num_lanes=lanes, seed=seed)
 
 
 def _lanes_outside(model: ProIn, scene) -> torch.Tensor:
@@ -88,10 +89,16 @@ def test_fused_inference_on_the_needed_lanes_equals_the_reference(backend: str, 
     before = {k: v.clone() for k, v in scene["lane"].items() if torch.is_tensor(v)}
     ran = []
     real = receptive.needed_lanes_map_encoder
-    monkeypatch.setattr(receptive, "needed_lanes_map_encoder", lambda *a: ran.append(1) or real(*a))
+
+    def spy(*args):  # noqa: ANN002, ANN202
+        out = real(*args)
+        ran.append(out is not None)
+        return out
+
+    monkeypatch.setattr(receptive, "needed_lanes_map_encoder", spy)
     with torch.inference_mode(), one_thread():
         want, got = ref(scene), fused(scene)
-    assert ran, "the fused inference path did not run on the needed lanes"
+    assert ran == [True], "the fused inference path did not run on the needed lanes"
     torch.testing.assert_close(got.traj, want.traj, rtol=0, atol=1e-4)
     torch.testing.assert_close(got.prob, want.prob, rtol=0, atol=1e-5)
     for key, value in before.items():  # forward never mutates its input
@@ -112,3 +119,19 @@ def test_training_and_attention_run_the_whole_map_encoder(monkeypatch: pytest.Mo
     model.set_kernels("reference")
     with torch.no_grad():
         model(scene)
+
+
+def test_a_scene_whose_lanes_are_all_read_runs_the_whole_encoder():
+    torch.manual_seed(0)
+    model = ProIn(hidden=16).eval()
+    model.set_kernels("fused")
+    scene = random_scene(num_agents=4, num_lanes=12, seed=1)  # a small map: every lane is close
+    lane_index = torch.cat([scene["lane", r, "lane"].edge_index for r in model.relations
+                            if ("lane", r, "lane") in scene.edge_types], 1)
+    a = torch.zeros(4, 16)
+    with torch.no_grad():
+        out = receptive.needed_lanes_map_encoder(
+            model.map_encoder, scene["lane"].x, a, scene["agent", "to", "lane"].edge_index,
+            scene["agent", "to", "lane"].edge_attr, lane_index, torch.zeros(lane_index.size(1), dtype=torch.long),
+            torch.stack([torch.arange(12), torch.zeros(12, dtype=torch.long)]), None)
+    assert out is None

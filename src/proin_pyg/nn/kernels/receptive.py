@@ -25,6 +25,12 @@ from .base import use_fused
 from .laneconv import FusedLaneConvs
 
 
+#: prune where the layers' output rows |S_1| + ... + |S_n| are at most this share of n·L: with
+#: (nearly) all lanes read, as on AV2's cropped maps, the transform-first fused LaneConv is ~5 %
+#: faster than these row-wise layers (bench/README.md, "Batch-1 latency")
+MAX_SHARE = 0.85
+
+
 class PrunedLanes(NamedTuple):
     """What the stages after the map encoder read: m [S, hidden] at the needed lanes, and the
     lane -> agent / lane -> mode edges with their sources renumbered into m's rows."""
@@ -76,7 +82,8 @@ def needed_lanes_map_encoder(encoder: nn.Module, lane_x: Tensor, agent_feat: Ten
     """:class:`~proin_pyg.nn.encoders.MapEncoder` (``encoder``) computed at the lanes the output
     reads: the sources of ``l2a_index`` [2, E] and of ``l2m`` ([2, E'], [E', 2]) when given.
 
-    Shapes as ``MapEncoder.forward``. Returns None (run the whole encoder) where no lane is read.
+    Shapes as ``MapEncoder.forward``. Returns None (run the whole encoder) where no lane is read,
+    or nearly all are (:data:`MAX_SHARE`).
     Inputs are not modified.
     """
     num_lanes = lane_x.size(0)
@@ -88,6 +95,8 @@ def needed_lanes_map_encoder(encoder: nn.Module, lane_x: Tensor, agent_feat: Ten
         return None
     convs = list(encoder.convs)
     sets = lane_sets(needed, lane_index, len(convs))
+    if int(torch.stack(sets[1:]).sum()) > MAX_SHARE * len(convs) * num_lanes:
+        return None  # (nearly) every lane is read: the whole fused encoder is as fast
     rows = [_numbering(s) for s in sets]
     first = sets[0].nonzero().squeeze(1)
     m = encoder.lane_inputs(lane_x.index_select(0, first))
@@ -106,4 +115,4 @@ def needed_lanes_map_encoder(encoder: nn.Module, lane_x: Tensor, agent_feat: Ten
     return PrunedLanes(m, l2a, l2m_out)
 
 
-__all__ = ["PrunedLanes", "applies", "lane_conv_rows", "lane_sets", "needed_lanes_map_encoder"]
+__all__ = ["MAX_SHARE", "PrunedLanes", "applies", "lane_conv_rows", "lane_sets", "needed_lanes_map_encoder"]
