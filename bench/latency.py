@@ -183,6 +183,7 @@ def main(argv: list[str] | None = None) -> None:
                     f"{scene['lane', 'to', 'agent'].edge_index.size(1)} l2a edges")
             for t in threads:
                 torch.set_num_threads(t)
+                print(f"{preset}: {t} threads, {len(calls)} runtimes interleaved ...", flush=True)
                 for name, (ms, cpu) in interleaved(calls, args.iters).items():
                     rows.append((preset, size, t, name, *p50_p90(ms), statistics.median(cpu)))
             torch.manual_seed(0)
@@ -190,6 +191,7 @@ def main(argv: list[str] | None = None) -> None:
             nets["fused"] = model_bench.build(net, "fused").eval()
             nets["fused"].load_state_dict(nets["reference"].state_dict())
             torch.set_num_threads(1)
+            print(f"{preset}: profile ...", flush=True)
             profiles[preset] = profile(nets, scene, args.iters)
     print(f"\nBatch-1 latency, hidden 128, one real scene each, runtimes interleaved per iteration, "
           f"{args.iters} iterations; torch {torch.__version__}; onnxruntime always 1 intra-op thread")
