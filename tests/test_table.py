@@ -156,6 +156,24 @@ def test_seeds_run_on_different_machines_are_reported_apart() -> None:
     assert not table.same_machine(resumed, here) and table.same_machine(None, here)
 
 
+def test_same_cpu_name_but_different_rounding_is_another_machine() -> None:
+    a = {"machine": {"cpu": "AMD EPYC", "cores": 2, "rounding": "0123456789ab"}}
+    b = {"machine": {"cpu": "AMD EPYC", "cores": 2, "rounding": "ba9876543210"}}
+    older = {"machine": {"cpu": "AMD EPYC", "cores": 2}}  # recorded before the probe existed
+    assert not table.same_machine(a, b)
+    assert table.same_machine(a, older) and table.same_machine(older, b)
+    assert not table.same_machine(a, {"machine": {"cpu": "Intel Xeon", "cores": 2}})
+
+
+def test_the_rounding_probe_is_repeatable_and_leaves_the_thread_count() -> None:
+    import torch
+
+    threads = torch.get_num_threads()
+    first = table.rounding_probe()
+    assert first == table.rounding_probe() and len(first) == 12 and int(first, 16) >= 0
+    assert torch.get_num_threads() == threads
+
+
 def test_a_run_records_its_machine_and_a_resume_elsewhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     table.record_machine(tmp_path)
     first = json.loads((tmp_path / "machine.json").read_text())

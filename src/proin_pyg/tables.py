@@ -292,7 +292,32 @@ def fingerprint() -> dict[str, Any]:
     except OSError:
         pass
     return {"cpu": model, "cores": os.cpu_count(), "torch": torch.__version__,
-            "torch_cuda": torch.version.cuda, "python": platform.python_version()}
+            "torch_cuda": torch.version.cuda, "python": platform.python_version(),
+            "rounding": rounding_probe()}
+
+
+def rounding_probe() -> str:
+    """12 hex digits of sha1 over a fixed float32 computation on one thread (an LSTM, a Linear,
+    an ``index_add_`` sum, a softmax: the kernels a training step runs). Two VMs that print the same
+    CPU model can still round differently (issue 26: same-seed runs 0.1 m apart); equal probes do
+    not prove equal training, a bit-identical rerun does, but different probes prove different
+    rounding."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        lstm, linear = torch.nn.LSTM(32, 64, batch_first=True), torch.nn.Linear(64, 64)
+        with torch.no_grad():
+            for param in [*lstm.parameters(), *linear.parameters()]:
+                param.copy_(0.1 * torch.randn(param.shape, generator=gen))
+            hidden = lstm(torch.randn(16, 8, 32, generator=gen))[0][:, -1]
+            sums = torch.zeros(4, 64).index_add_(0, torch.arange(16) % 4, torch.relu(linear(hidden)))
+            probs = torch.softmax(sums @ sums.T, dim=-1)
+        return hashlib.sha1(sums.numpy().tobytes() + probs.numpy().tobytes()).hexdigest()[:12]
+    finally:
+        torch.set_num_threads(threads)
 
 
 def same_machine(a: Any, b: Any) -> bool:
@@ -300,8 +325,10 @@ def same_machine(a: Any, b: Any) -> bool:
     runs) pairs with anything, a run resumed on another machine with nothing."""
     if a is None or b is None:
         return True
-    return bool(a.get("machine")) and not a.get("resumed_elsewhere") and not b.get("resumed_elsewhere") \
-        and a["machine"] == b["machine"]
+    if not (a.get("machine") and b.get("machine")) or a.get("resumed_elsewhere") or b.get("resumed_elsewhere"):
+        return False
+    shared = set(a["machine"]) & set(b["machine"])  # a record from before the rounding probe lacks it
+    return all(a["machine"][key] == b["machine"][key] for key in shared)
 
 
 def record_machine(run_dir: Path) -> None:
