@@ -111,7 +111,8 @@ def test_forecast_with_a_joint_checkpoint_writes_every_scored_agents_worlds(av2_
         # the worlds are predict_step's: its world probabilities, ranked (stable), every scored track
         want = expected[sid]
         order = np.argsort(-want["prob"].numpy(), kind="stable")
-        np.testing.assert_allclose(probs[0], want["prob"].numpy()[order], atol=1e-8)
+        # float32 rounding: the forecast batches the scenes its own way (and 2 threads sum in other orders)
+        np.testing.assert_allclose(probs[0], want["prob"].numpy()[order], atol=1e-6)
         assert set(want["track_id"]) == scored
         for track, traj in zip(want["track_id"], want["traj"].numpy()):
             np.testing.assert_allclose(tracks[track][1], traj[order], atol=1e-3)  # metres, city frame
