@@ -46,10 +46,12 @@ def session(module: nn.Module, args: tuple, dims: tuple, path: Path) -> tuple:
     """(onnxruntime session with 1 thread, its feeds) of ``module`` exported at opset 18."""
     import onnxruntime as ort
 
+    from proin_pyg.export import translations
+
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(module, args, str(path), dynamo=True, opset_version=18, dynamic_shapes=dims,
-                          verbose=False)
+                          verbose=False, custom_translation_table=translations())
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = opts.inter_op_num_threads = 1
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])

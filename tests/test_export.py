@@ -183,3 +183,44 @@ def test_proin_export_writes_a_checked_model_and_its_description(fmt: str, av1_r
     assert [o.name for o in session.get_outputs()] == ["traj", "prob"]
     assert session.get_inputs()[0].shape == ["N", t, 3] and info["inputs"][0]["shape"] == ["N", t, 3]
     assert {r["agents"] for r in info["check"]["results"].values()} >= {1}
+
+
+# ---------------------------------------------------------------- the softmax maximum as ScatterND max
+def test_index_max_is_the_per_target_maximum_and_minus_inf_without_entries() -> None:
+    from proin_pyg.nn.sums import index_max
+
+    src = torch.tensor([[1.0, -5.0], [3.0, -7.0], [-2.0, 4.0], [0.5, 0.5]])
+    index = torch.tensor([2, 0, 2, 2])
+    want = torch.tensor([[3.0, -7.0], [float("-inf"), float("-inf")], [1.0, 4.0]])  # by hand
+    assert torch.equal(index_max(src, index, 3), want)
+
+
+def test_exported_softmax_maximum_is_one_scatternd_max_equal_to_pyg(tmp_path: Path) -> None:
+    """segment_softmax under ONNX export: its maximum is a ScatterND max (export.translations),
+    no ScatterElements; onnxruntime equals PyG's softmax on other sizes than the example's."""
+    _needs_onnx()
+    import onnx
+    from torch.export import Dim
+    from torch_geometric.utils import softmax
+
+    from proin_pyg.export import ort_session, translations
+    from proin_pyg.nn.sums import segment_softmax
+
+    class Softmax(torch.nn.Module):
+        def forward(self, src: torch.Tensor, index: torch.Tensor, nodes: torch.Tensor) -> torch.Tensor:
+            return segment_softmax(src, index, nodes.size(0))
+
+    g = torch.Generator().manual_seed(0)
+    src, index, nodes = 30 * torch.randn(50, 4, generator=g), torch.randint(0, 7, (50,), generator=g), torch.zeros(9)
+    e, n = Dim("E"), Dim("N")
+    torch.onnx.export(Softmax().eval(), (src, index, nodes), str(tmp_path / "s.onnx"), dynamo=True, opset_version=18,
+                      dynamic_shapes=({0: e}, {0: e}, {0: n}), custom_translation_table=translations(),
+                      verbose=False)
+    ops = [(node.op_type, {a.name: a.s for a in node.attribute}.get("reduction"))
+           for node in onnx.load(str(tmp_path / "s.onnx")).graph.node if node.op_type.startswith("Scatter")]
+    assert sorted(ops) == [("ScatterND", b"add"), ("ScatterND", b"max")]
+    session = ort_session(tmp_path / "s.onnx")
+    for edges, targets in ((50, 9), (13, 20), (1, 3)):  # targets 7.. of (50, 9) and most of (13, 20) have no entry
+        s, i = 30 * torch.randn(edges, 4, generator=g), torch.randint(0, targets, (edges,), generator=g)
+        (got,) = session.run(None, {"src": s.numpy(), "index": i.numpy(), "nodes": torch.zeros(targets).numpy()})
+        torch.testing.assert_close(torch.from_numpy(got), softmax(s, i, None, targets), rtol=1e-6, atol=1e-7)

@@ -139,6 +139,25 @@ def _distinct_sizes(inputs: dict[str, Tensor]) -> dict[str, Tensor]:
     return out
 
 
+def _index_reduce_onnx(self: Any, dim: int, index: Any, source: Any, reduce: str,
+                       include_self: bool = True) -> Any:
+    """ONNX of ``aten.index_reduce`` as the layers use it (:func:`~proin_pyg.nn.sums.index_max`):
+    one ``ScatterND`` with a row index, ``reduction="max"`` / ``"min"`` (opset 18)."""
+    from onnxscript import opset18 as op
+
+    if dim != 0 or reduce not in ("amax", "amin") or not include_self:
+        raise NotImplementedError(f"index_reduce(dim={dim}, reduce={reduce!r}, include_self={include_self}): "
+                                  "only dim=0, amax/amin, include_self=True export")
+    return op.ScatterND(self, op.Unsqueeze(index, [1]), source, reduction=reduce[1:])
+
+
+def translations() -> dict[Any, Any]:
+    """``torch.onnx.export``'s ``custom_translation_table`` for the layers: the softmax maximum's
+    ``index_reduce`` (:func:`~proin_pyg.nn.sums.index_max`) as ScatterND max, which neither
+    PyTorch nor onnxscript translate."""
+    return {torch.ops.aten.index_reduce.default: _index_reduce_onnx}
+
+
 def dynamic_axes(relations: Sequence[str]) -> dict[str, dict[int, str]]:
     """Input name -> {axis: symbol}: N agents, L lanes, E_<edges> per edge input."""
     axes: dict[str, dict[int, str]] = {"agent_x": {0: "N"}, "agent_pos": {0: "N"}, "agent_type": {0: "N"},
@@ -175,7 +194,7 @@ def export_onnx(model: nn.Module, example: HeteroData, path: str | Path, opset: 
         warnings.simplefilter("ignore")  # the exporter's notes on PyTorch internals
         torch.onnx.export(wrapper, args, str(path), input_names=names, output_names=list(OUTPUTS),
                           opset_version=opset, dynamo=True, dynamic_shapes=(*fixed, rest),
-                          external_data=False, verbose=False)
+                          external_data=False, verbose=False, custom_translation_table=translations())
     return describe(model, opset)
 
 
