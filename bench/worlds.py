@@ -3,10 +3,13 @@
     python bench/worlds.py                       # seeds 0 and 1, ~2 minutes of a core per training
     python bench/worlds.py --seeds 0 1 2 --out bench/results/issue24-worlds.json
     python bench/worlds.py --cost                # CPU time of a training step on the real AV2 samples
+    python bench/worlds.py --arms joint --seeds 0 1 2 --lr 3e-3 --steps 1000 --lr-drop 0.8  # the slow test's recipe
 
 The setting of tests/test_demo_multi.py: 100 generated scenes (data seed 0: 80 train, 10 val),
-scenes that keep every scored agent, hidden 16, ``zero_init_residual``, Adam at 1e-2, batch 8,
-500 steps over one fixed shuffled order of the train batches, one thread. Per seed (the torch seed
+scenes that keep every scored agent, hidden 16, ``zero_init_residual``, batch 8, one fixed
+shuffled order of the train batches, one thread; by default Adam at 1e-2 for 500 steps (the first
+recipe), ``--lr``, ``--steps``, ``--lr-drop`` set another (tests/test_demo_multi.py: 3e-3, 1000
+steps, 3e-4 from step 800). Per seed (the torch seed
 of the initialisation and of that order), three arms scored with the av2 world metrics at K = 6
 (:func:`proin_pyg.metrics_multi.world_scores`) on the generated val split:
 
@@ -64,35 +67,41 @@ def data(root: Path, num_scenes: int = 100) -> GeneratedDataModule:
     return dm
 
 
-def train_arm(dm: GeneratedDataModule, arm: str, seed: int, steps: int, hidden: int = 16) -> ProInModule:
-    """``steps`` Adam steps (1e-2) of the arm's network from torch seed ``seed`` (module docstring)."""
+def train_arm(dm: GeneratedDataModule, arm: str, seed: int, steps: int, hidden: int = 16, lr: float = 1e-2,
+              drop: float | None = None) -> ProInModule:
+    """``steps`` Adam steps at ``lr`` of the arm's network from torch seed ``seed`` (module docstring);
+    with ``drop``, the learning rate falls to ``lr / 10`` from step ``int(drop * steps)``."""
     torch.manual_seed(seed)
     joint = arm == "joint"
     net = ProIn(**dm.network_args(), hidden=hidden, joint_worlds=joint, zero_init_residual=True)
     module = ProInModule(net, loss=WorldLoss() if joint else ProInLoss(), multi_agent=True)
-    opt = torch.optim.Adam(module.parameters(), lr=1e-2)
+    opt = torch.optim.Adam(module.parameters(), lr=lr)
     train = list(DataLoader(dm.dataset("train"), batch_size=8, shuffle=True))  # one order, every epoch
     module.train()
     for step in range(steps):
+        if drop is not None and step == int(drop * steps):
+            for group in opt.param_groups:
+                group["lr"] = lr / 10
         opt.zero_grad()
         module.training_step(train[step % len(train)], 0).backward()
         opt.step()
     return module.eval()
 
 
-def run(root: Path, seeds: list[int], steps: int) -> dict[str, Any]:
+def run(root: Path, seeds: list[int], steps: int, lr: float = 1e-2, drop: float | None = None,
+        arms: tuple[str, ...] = ARMS) -> dict[str, Any]:
     """``{'setting', 'constant_velocity': {metric: value}, 'seeds': {seed: {arm: {metric: value}}}}``."""
     dm = data(root)
     val = list(DataLoader(dm.dataset("val"), batch_size=8))
     scored = sum(int(b["agent"].is_scored.sum()) for b in val)
     cv = world_scores(ProInModule(ConstantVelocity(future_steps=60), multi_agent=True).predict_modes, val)
     out: dict[str, Any] = {"setting": {"scenes": 100, "val_scenes": len(dm.dataset("val")), "val_scored": scored,
-                                       "hidden": 16, "steps": steps, "lr": 1e-2, "batch": 8},
+                                       "hidden": 16, "steps": steps, "lr": lr, "lr_drop": drop, "batch": 8},
                            "constant_velocity": {m: cv[m] for m in METRICS}, "seeds": {}}
     for seed in seeds:
-        for arm in ARMS:
+        for arm in arms:
             start = time.perf_counter()
-            scores = world_scores(train_arm(dm, arm, seed, steps).predict_modes, val)
+            scores = world_scores(train_arm(dm, arm, seed, steps, lr=lr, drop=drop).predict_modes, val)
             row = {m: scores[m] for m in METRICS} | {"train_s": time.perf_counter() - start}
             out["seeds"].setdefault(str(seed), {})[arm] = row
             print(f"seed {seed} {arm}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()), flush=True)
@@ -100,18 +109,20 @@ def run(root: Path, seeds: list[int], steps: int) -> dict[str, Any]:
 
 
 def table(result: dict[str, Any]) -> str:
-    """The markdown table of :func:`run`'s result: per seed, mean, paired joint − marginal."""
+    """The markdown table of :func:`run`'s result: per seed, mean, and (both arms run) the paired
+    joint − marginal."""
     seeds = sorted(result["seeds"], key=int)
     lines = ["| generated val | " + " | ".join(METRICS) + " |", "|---" * (len(METRICS) + 1) + "|",
              "| constant-velocity world | " + " | ".join(f"{result['constant_velocity'][m]:.3f}" for m in METRICS)
              + " |"]
-    for arm in ARMS:
+    arms = [arm for arm in ARMS if all(arm in result["seeds"][seed] for seed in seeds)]
+    for arm in arms:
         for seed in seeds:
             lines.append(f"| {arm}, seed {seed} | "
                          + " | ".join(f"{result['seeds'][seed][arm][m]:.3f}" for m in METRICS) + " |")
         means = [sum(result["seeds"][s][arm][m] for s in seeds) / len(seeds) for m in METRICS]
         lines.append(f"| **{arm}, mean** | " + " | ".join(f"**{v:.3f}**" for v in means) + " |")
-    if len(seeds) >= 2:
+    if len(seeds) >= 2 and len(arms) == 2:
         diffs = [paired([result["seeds"][s]["joint"][m] - result["seeds"][s]["marginal"][m] for s in seeds])
                  for m in METRICS]
         lines.append(f"| joint − marginal, {len(seeds)} pairs: mean ± sd [95 %] | "
@@ -160,6 +171,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--lr", type=float, default=1e-2, help="Adam's learning rate")
+    parser.add_argument("--lr-drop", type=float, default=None,
+                        help="fraction of the steps after which the learning rate is lr / 10")
+    parser.add_argument("--arms", default=",".join(ARMS), help="comma-separated: joint, marginal")
     parser.add_argument("--root", type=Path, default=REPO / "data" / "bench" / "worlds",
                         help="where the generated scenes are written and processed")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "issue24-worlds.json")
@@ -176,7 +191,11 @@ def main(argv: list[str] | None = None) -> int:
         for arm, _, _, seconds in costs:
             print(f"{arm}: {seconds / costs[0][3]:.2f}x the first arm's step")
         return 0
-    result = run(args.root, args.seeds, args.steps)
+    arms = tuple(a for a in args.arms.split(",") if a)
+    unknown = set(arms) - set(ARMS)
+    if unknown:
+        parser.error(f"--arms: unknown {sorted(unknown)}; choose from {', '.join(ARMS)}")
+    result = run(args.root, args.seeds, args.steps, lr=args.lr, drop=args.lr_drop, arms=arms)
     atomic_write_text(args.out, json.dumps(result, indent=1) + "\n")
     print(table(result))
     print(f"wrote {args.out}")
