@@ -5,7 +5,7 @@
 seed_everything: 0
 test_after_fit: true
 trainer:
-  max_epochs: 8
+  max_epochs: 7
   accelerator: cpu
   devices: 1
   default_root_dir: runs/demo
@@ -39,6 +39,7 @@ trainer:
 # how the network runs, not what it is (proin_pyg.execution.Execution; docs/performance.md)
 execution:
   kernels: auto  # fused on CPU, reference (plain PyG layers) elsewhere
+  keep_freed_memory: true  # CPU job: glibc keeps freed blocks for reuse (same values, 17 % less time an epoch)
   # memory-lean training (same results, ~10 % more compute): add -c conf/lean.yaml
 model:
   class_path: proin_pyg.module.ProInModule
@@ -48,12 +49,12 @@ model:
       init_args:
         # hist_steps, future_steps, num_modes, lane_attr_dim, num_agent_types, dilations:
         # taken from the data section (proin_pyg.cli links them; set each once, there)
-        hidden: 64
+        hidden: 48      # the demo's size, with 7 epochs: under 5 minutes on 2 cores (docs/choices.md, Demo)
         zero_init_residual: true  # each M2A/A2A stage starts as the identity (docs/choices.md)
         detach_scores: offsets    # score head on detached offsets, attached mode features (issue 26: docs/choices.md)
-    # the paper's two stages, compressed: stage 1 on epochs 0-2, stage 2 on 3-7; with ~400 steps in
+    # the paper's two stages, compressed: stage 1 on epochs 0-2, stage 2 on 3-6; with ~440 steps in
     # all (not the paper's ~500k) a higher learning rate, 3e-3, then 3e-4 for the last epoch
-    lr_schedule: [[0, 0.003], [7, 0.0003]]
+    lr_schedule: [[0, 0.003], [6, 0.0003]]
     stage2_start_epoch: 3
 data:
   class_path: proin_pyg.data.generated.GeneratedDataModule

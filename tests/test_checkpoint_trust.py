@@ -225,7 +225,7 @@ def test_typed_and_config_options_beat_the_checkpoint_and_paths_never_come_from_
     assert module.hparams.miss_threshold == 100 and module.test_report.miss_threshold == 100
     assert module.metrics_dir is None  # the config's default: the logger's folder
     # conf/demo.yaml's own values, not the checkpoint's
-    assert module.lr_schedule == [[0, 0.003], [7, 0.0003]] and module.stage2_start_epoch == 3
+    assert module.lr_schedule == [[0, 0.003], [6, 0.0003]] and module.stage2_start_epoch == 3
     assert module.hparams.test_plots == 3
     run("fit", generated_root, tmp_path, monkeypatch, "--ckpt_path", str(path),
         "--model.init_args.lr_schedule", "[[0, 0.01]]", "--no_test_after_fit")
@@ -238,7 +238,7 @@ def test_typed_and_config_options_beat_the_checkpoint_and_paths_never_come_from_
 def test_the_network_shape_comes_from_the_checkpoint_with_a_notice(
         cli_ckpt: Path, tmp_path: Path, generated_root: Path, monkeypatch: pytest.MonkeyPatch, caught: dict,
         capsys: pytest.CaptureFixture[str]) -> None:
-    # cli_ckpt was trained with --model...hidden 16; conf/demo.yaml says 64
+    # cli_ckpt was trained with --model...hidden 16; conf/demo.yaml says 48
     run("test", generated_root, tmp_path, monkeypatch, "--ckpt_path", str(cli_ckpt))
     net = caught["model"].model
     assert net.init_args["hidden"] == 16
@@ -246,7 +246,7 @@ def test_the_network_shape_comes_from_the_checkpoint_with_a_notice(
     assert {k: v.shape for k, v in caught["model"].state_dict().items() if k in saved} == \
         {k: v.shape for k, v in saved.items()}
     notes = [line for line in capsys.readouterr().err.splitlines() if "hidden" in line]
-    assert len(notes) == 1 and "64" in notes[0] and "16" in notes[0]
+    assert len(notes) == 1 and "48" in notes[0] and "16" in notes[0]
     # a runtime choice of the config is kept (same weights, another implementation)
     run("test", generated_root, tmp_path, monkeypatch, "--ckpt_path", str(cli_ckpt),
         "--execution.kernels", "reference")
@@ -299,7 +299,7 @@ def test_ckpt_path_last_is_the_newest_last_checkpoint_of_the_run(
 @pytest.mark.slow
 def test_a_checkpoint_tests_with_the_dataset_config_alone(cli_ckpt: Path, tmp_path: Path, generated_root: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
-    """Item 13: trained with --model...hidden 16, tested with conf/demo.yaml (hidden 64) untouched."""
+    """Item 13: trained with --model...hidden 16, tested with conf/demo.yaml (hidden 48) untouched."""
     import json
 
     monkeypatch.chdir(tmp_path)
