@@ -103,14 +103,18 @@ def main(argv: list[str] | None = None) -> None:
         folder = args.keep or Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / f"{args.preset}.onnx"
+        if path.exists():  # --keep names a folder of the user's: never write over a file there
+            raise SystemExit(f"{path} exists; --keep a folder without it")
+        from proin_pyg.nn import sums
+
+        saved = sums.index_max
         if args.pyg_max:
             from torch_geometric.utils import scatter
 
-            from proin_pyg.nn import sums
-
-            saved, sums.index_max = sums.index_max, lambda s, i, n: scatter(s, i, 0, dim_size=n, reduce="max")
-        export.export_onnx(copy.deepcopy(ref), scene, path)
-        if args.pyg_max:
+            sums.index_max = lambda s, i, n: scatter(s, i, 0, dim_size=n, reduce="max")
+        try:
+            export.export_onnx(copy.deepcopy(ref), scene, path)
+        finally:
             sums.index_max = saved
         names = {i.name for i in export.ort_session(path).get_inputs()}
         feeds = {k: v.numpy() for k, v in export.onnx_inputs(scene, ref.relations).items() if k in names}
