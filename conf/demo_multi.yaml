@@ -10,6 +10,9 @@
 # tests/test_demo_multi.py, figures in bench/README.md ("Multi-agent demo").
 # Writes runs/demo_multi/.
 trainer:
+  # 14 epochs, not the single-agent demo's 7: at 7 the joint decoder (seed 0) ends above the
+  # constant-velocity world (avgMinFDE_6 11.4 against 7.8 m); at 14 it is under it (bench/README.md)
+  max_epochs: 14
   default_root_dir: runs/demo_multi
   logger:
     - class_path: lightning.pytorch.loggers.CSVLogger
@@ -41,6 +44,9 @@ model:
       class_path: proin_pyg.losses.WorldLoss
       init_args: {margin: 0.2, eta: 2.0, zeta: 8.0, varsigma: 4.0, alpha: 1.0, beta: 0.2}
     multi_agent: true
+    # stage 1 on epochs 0-4, stage 2 on 5-13, 3e-4 in the last epoch (about 5.5 minutes on 2 cores)
+    lr_schedule: [[0, 0.003], [13, 0.0003]]
+    stage2_start_epoch: 5
 data:
   init_args:
     format: av2
