@@ -4,6 +4,7 @@
     python bench/worlds.py --seeds 0 1 2 --out bench/results/issue24-worlds.json
     python bench/worlds.py --cost                # CPU time of a training step on the real AV2 samples
     python bench/worlds.py --arms joint --seeds 0 1 2 --lr 3e-3 --steps 1000 --lr-drop 0.8  # the slow test's recipe
+    python bench/worlds.py --demo joint:0=runs/joint_s0 marginal:0=runs/marginal_s0 ...  # the full demo
 
 The setting of tests/test_demo_multi.py: 100 generated scenes (data seed 0: 80 train, 10 val),
 scenes that keep every scored agent, hidden 16, ``zero_init_residual``, batch 8, one fixed
@@ -19,8 +20,15 @@ of the initialisation and of that order), three arms scored with the av2 world m
   agents' mean; :func:`proin_pyg.worlds.world_probabilities`);
 * ``constant velocity``: every scored agent at its last velocity, one world (no training, no seed).
 
-Prints a markdown table (per seed, the mean, and the paired difference joint − marginal of each
-metric, :func:`proin_pyg.paired.paired`) and writes the figures as JSON (``--out``, atomically).
+Prints a markdown table (per seed, the mean, each arm's difference from the constant-velocity
+world, and the paired difference joint − marginal of each metric, :func:`proin_pyg.paired.paired`) and writes the figures as JSON (``--out``, atomically).
+
+``--demo ARM:SEED=RUN ...``: the full multi-agent demo instead (``proin fit -c conf/demo.yaml -c
+conf/demo_multi.yaml --seed_everything SEED``, for ``marginal`` with ``--model.init_args.model.init_args
+.joint_worlds false --model.init_args.loss proin_pyg.losses.ProInLoss``): reads each run folder's
+``test_metrics.json`` (what ``lightning test`` wrote after the fit) and scores the constant-velocity
+world on the same generated val split (``--demo-data``, conf/demo_multi.yaml's scenes), then prints
+the same table.
 
 ``--cost``: the process CPU time of one training step (forward + backward + Adam, one thread,
 hidden 128, the paper's AV2 network) on the 16 real AV2 train samples in one batch, for the
@@ -108,6 +116,42 @@ def run(root: Path, seeds: list[int], steps: int, lr: float = 1e-2, drop: float 
     return out
 
 
+#: conf/demo_multi.yaml's data section (the scenes the demo's runs were tested on)
+DEMO_DATA = dict(format="av2", num_scenes=500, seed=0, test_split="val",
+                 dataset_kwargs={"keep_scored": True, "scored_margin": 50.0})
+
+
+def demo_result(runs: list[str], data_root: Path) -> dict[str, Any]:
+    """:func:`run`'s result for finished demo runs ``ARM:SEED=FOLDER`` (module docstring): each
+    folder's one ``logs/version_*/test_metrics.json``, and the constant-velocity world on the val
+    split of the scenes under ``data_root``."""
+    out: dict[str, Any] = {"setting": {"demo": "conf/demo.yaml + conf/demo_multi.yaml", "data": str(data_root)},
+                           "seeds": {}}
+    for spec in runs:
+        label, sep, folder = spec.partition("=")
+        arm, _, seed = label.partition(":")
+        if not sep or arm not in ARMS or not seed.isdigit():
+            raise SystemExit(f"--demo {spec!r}: expected ARM:SEED=FOLDER with ARM in {ARMS}")
+        found = sorted(Path(folder).glob("logs/version_*/test_metrics.json"))
+        if len(found) != 1:
+            raise SystemExit(f"--demo {spec!r}: expected one logs/version_*/test_metrics.json under {folder}, "
+                             f"found {len(found)}")
+        metrics = json.loads(found[0].read_text())
+        missing = [m for m in METRICS if f"test_{m}" not in metrics]
+        if missing:
+            raise SystemExit(f"{found[0]}: no {', '.join('test_' + m for m in missing)} (not a multi-agent run?)")
+        out["seeds"].setdefault(seed, {})[arm] = {m: float(metrics[f"test_{m}"]) for m in METRICS}
+    dm = GeneratedDataModule(root=str(data_root), batch_size=16, flip_p=0.0, mask_p=0.0, **DEMO_DATA)
+    dm.prepare_data()
+    dm.setup("test")
+    val = list(DataLoader(dm.dataset("val"), batch_size=16))
+    cv = world_scores(ProInModule(ConstantVelocity(future_steps=60), multi_agent=True).predict_modes, val)
+    out["setting"] |= {"val_scenes": len(dm.dataset("val")), "val_scored": sum(int(b["agent"].is_scored.sum())
+                                                                              for b in val)}
+    out["constant_velocity"] = {m: cv[m] for m in METRICS}
+    return out
+
+
 def table(result: dict[str, Any]) -> str:
     """The markdown table of :func:`run`'s result: per seed, mean, and (both arms run) the paired
     joint − marginal."""
@@ -122,6 +166,12 @@ def table(result: dict[str, Any]) -> str:
                          + " | ".join(f"{result['seeds'][seed][arm][m]:.3f}" for m in METRICS) + " |")
         means = [sum(result["seeds"][s][arm][m] for s in seeds) / len(seeds) for m in METRICS]
         lines.append(f"| **{arm}, mean** | " + " | ".join(f"**{v:.3f}**" for v in means) + " |")
+        if len(seeds) >= 2:  # the baseline has no seed: the difference per seed is the arm's spread
+            vs_cv = [paired([result["seeds"][s][arm][m] - result["constant_velocity"][m] for s in seeds])
+                     for m in METRICS]
+            lines.append(f"| {arm} − constant velocity, {len(seeds)} seeds: mean ± sd [95 %]; verdict | "
+                         + " | ".join(f"{p.mean:+.3f} ± {p.std:.3f} [{p.low:+.2f}, {p.high:+.2f}]; {_verdict(p)}"
+                                      for p in vs_cv) + " |")
     if len(seeds) >= 2 and len(arms) == 2:
         diffs = [paired([result["seeds"][s]["joint"][m] - result["seeds"][s]["marginal"][m] for s in seeds])
                  for m in METRICS]
@@ -179,6 +229,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="where the generated scenes are written and processed")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "issue24-worlds.json")
     parser.add_argument("--cost", action="store_true", help="CPU time per training step on the real AV2 samples")
+    parser.add_argument("--demo", nargs="+", metavar="ARM:SEED=RUN", default=None,
+                        help="finished full-demo runs to tabulate against the constant-velocity world")
+    parser.add_argument("--demo-data", type=Path, default=REPO / "data" / "synthetic" / "av2_multi",
+                        help="the generated scenes the --demo runs were tested on")
     parser.add_argument("--report", action="store_true", help="print the table of the --out file, train nothing")
     args = parser.parse_args(argv)
     if args.report:
@@ -186,6 +240,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     warnings.filterwarnings("ignore", message=".*self.trainer. reference")  # training_step's logs, no Trainer
     torch.set_num_threads(1)  # the setting of the slow test (tests/graphs.one_thread)
+    if args.demo:
+        result = demo_result(args.demo, args.demo_data)
+        atomic_write_text(args.out, json.dumps(result, indent=1) + "\n")
+        print(table(result))
+        print(f"wrote {args.out}")
+        return 0
     if args.cost:
         costs = step_costs(args.root)
         for arm, _, _, seconds in costs:

@@ -29,8 +29,9 @@ trainer:
         auto_insert_metric_name: false
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args: {filename: last, save_top_k: 1, dirpath: runs/demo_multi/checkpoints}
+    # the world plots once, after the last epoch (every epoch: 15 % of the run; timing.json)
     - class_path: proin_pyg.viz.PlotCallback
-      init_args: {every_n_epochs: 1, num_scenes: 2}
+      init_args: {every_n_epochs: 0, last_epoch: true, num_scenes: 2}
     - class_path: proin_pyg.io.prediction_writer.SubmissionWriter
       init_args: {format: av2, output: runs/demo_multi/submission/demo_multi.parquet}
     - class_path: proin_pyg.timing.RunTimer  # where the time went: logs/version_N/timing.json
@@ -44,7 +45,7 @@ model:
       class_path: proin_pyg.losses.WorldLoss
       init_args: {margin: 0.2, eta: 2.0, zeta: 8.0, varsigma: 4.0, alpha: 1.0, beta: 0.2}
     multi_agent: true
-    # stage 1 on epochs 0-4, stage 2 on 5-13, 3e-4 in the last epoch (about 5.5 minutes on 2 cores)
+    # stage 1 on epochs 0-4, stage 2 on 5-13, 3e-4 in the last epoch (about 6 minutes on 2 cores)
     lr_schedule: [[0, 0.003], [13, 0.0003]]
     stage2_start_epoch: 5
 data:
