@@ -1,8 +1,11 @@
-"""The multi-agent demo's claim (issue 24, item 5): on generated AV2-format scenes, the joint decoder
-after a short training beats the constant-velocity world (every scored agent at its last velocity;
-one world, i.e. K copies) on avgMinFDE_6 of the generated val split. Small and CPU-sized: 100
-generated scenes (80 train, 10 val), hidden 16, 500 Adam steps at 1e-2 (measured below; about
-2 minutes of one CPU core)."""
+"""The multi-agent demo's claim (issue 24, item 5) on a CPU-sized set: on generated AV2-format
+scenes, the joint decoder after a short training beats the constant-velocity world (every scored
+agent at its last velocity; one world, i.e. K copies) on avgMinFDE_6 of the generated val split.
+100 generated scenes (80 train, 10 val), hidden 16, 500 Adam steps at 1e-2, torch seed 0 (measured
+below; about 2 minutes of one CPU core). At this size other seeds land on both sides of the
+baseline, so the test is a smoke test of the whole path at one measured seed; the claim at several
+seeds is the full demo's, conf/demo_multi.yaml (3 of 3 seeds per arm under the baseline:
+bench/README.md, "Multi-agent demo")."""
 from __future__ import annotations
 
 from pathlib import Path
