@@ -27,7 +27,8 @@ world, and the paired difference joint − marginal of each metric, :func:`proin
 conf/demo_multi.yaml --seed_everything SEED``, for ``marginal`` with ``--model.init_args.model.init_args
 .joint_worlds false --model.init_args.loss proin_pyg.losses.ProInLoss``): reads each run folder's
 ``test_metrics.json`` (what ``lightning test`` wrote after the fit) and scores the constant-velocity
-world on the same generated val split (``--demo-data``, conf/demo_multi.yaml's scenes), then prints
+world on the same generated val split (under ``--demo-data``, built with the runs' data settings from
+their ``config.yaml``), then prints
 the same table.
 
 ``--cost``: the process CPU time of one training step (forward + backward + Adam, one thread,
@@ -47,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import yaml
 from torch_geometric.loader import DataLoader
 
 from proin_pyg.baselines import ConstantVelocity
@@ -116,17 +118,19 @@ def run(root: Path, seeds: list[int], steps: int, lr: float = 1e-2, drop: float 
     return out
 
 
-#: conf/demo_multi.yaml's data section (the scenes the demo's runs were tested on)
-DEMO_DATA = dict(format="av2", num_scenes=500, seed=0, test_split="val",
-                 dataset_kwargs={"keep_scored": True, "scored_margin": 50.0})
+#: the data settings of a run's config.yaml that decide its val scenes (read from every run, which
+#: must agree; passed to :class:`GeneratedDataModule`, no other class, with ``--demo-data`` as root)
+SCENE_KEYS = ("format", "num_scenes", "seed", "val_split", "dilations", "crop", "delta", "horizon", "a2a_radius",
+              "a2l_radius", "num_modes", "a2a_self_loops", "max_agents", "max_lane_nodes", "max_relation_edges",
+              "dataset_kwargs")
 
 
 def demo_result(runs: list[str], data_root: Path) -> dict[str, Any]:
     """:func:`run`'s result for finished demo runs ``ARM:SEED=FOLDER`` (module docstring): each
     folder's one ``logs/version_*/test_metrics.json``, and the constant-velocity world on the val
-    split of the scenes under ``data_root``."""
-    out: dict[str, Any] = {"setting": {"demo": "conf/demo.yaml + conf/demo_multi.yaml", "data": str(data_root)},
-                           "seeds": {}}
+    split of the scenes under ``data_root``, built with the runs' data settings (``config.yaml``)."""
+    out: dict[str, Any] = {"setting": {"demo": "conf/demo.yaml + conf/demo_multi.yaml"}, "seeds": {}}
+    scenes: dict[str, Any] | None = None
     for spec in runs:
         label, sep, folder = spec.partition("=")
         arm, _, seed = label.partition(":")
@@ -140,14 +144,21 @@ def demo_result(runs: list[str], data_root: Path) -> dict[str, Any]:
         missing = [m for m in METRICS if f"test_{m}" not in metrics]
         if missing:
             raise SystemExit(f"{found[0]}: no {', '.join('test_' + m for m in missing)} (not a multi-agent run?)")
+        config = found[0].parent / "config.yaml"
+        data = (yaml.safe_load(config.read_text()) or {}).get("data", {}).get("init_args", {})
+        these = {k: data[k] for k in SCENE_KEYS if k in data}
+        if scenes is not None and these != scenes:
+            raise SystemExit(f"{config}: its data settings differ from the first run's: "
+                             f"{ {k: v for k, v in these.items() if scenes.get(k) != v} }")
+        scenes = these
         out["seeds"].setdefault(seed, {})[arm] = {m: float(metrics[f"test_{m}"]) for m in METRICS}
-    dm = GeneratedDataModule(root=str(data_root), batch_size=16, flip_p=0.0, mask_p=0.0, **DEMO_DATA)
+    assert scenes is not None  # argparse: at least one run
+    dm = GeneratedDataModule(root=str(data_root), batch_size=16, flip_p=0.0, mask_p=0.0, **scenes)
     dm.prepare_data()
-    dm.setup("test")
-    val = list(DataLoader(dm.dataset("val"), batch_size=16))
+    val = list(DataLoader(dm.dataset(scenes.get("val_split", "val")), batch_size=16))
     cv = world_scores(ProInModule(ConstantVelocity(future_steps=60), multi_agent=True).predict_modes, val)
-    out["setting"] |= {"val_scenes": len(dm.dataset("val")), "val_scored": sum(int(b["agent"].is_scored.sum())
-                                                                              for b in val)}
+    out["setting"] |= {"scenes": scenes, "val_scenes": sum(b.num_graphs for b in val),
+                       "val_scored": sum(int(b["agent"].is_scored.sum()) for b in val)}
     out["constant_velocity"] = {m: cv[m] for m in METRICS}
     return out
 
