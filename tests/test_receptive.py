@@ -27,18 +27,40 @@ def test_lane_sets_on_a_chain_grow_by_one_hop_per_layer():
         [[2, 3, 4, 5], [3, 4, 5], [4]]
 
 
-def test_lane_conv_rows_are_the_layers_rows():
+def test_nested_rows_make_every_lane_set_a_prefix():
+    # lanes 0 -> 1 -> 2 -> 3 -> 4 -> 5 and 5 -> 4, as above; needed: lane 4
+    index = torch.tensor([[0, 1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 4]])
+    etype = torch.tensor([0, 0, 0, 0, 0, 1])
+    needed = torch.zeros(6, dtype=torch.bool)
+    needed[4] = True
+    sets = receptive.lane_sets(needed, index, 2)  # S_0 = {2..5}, S_1 = {3, 4, 5}, S_2 = {4}
+    rows = receptive.nested_rows(sets, [4, 3, 1], index, etype, 2)
+    assert rows.order.tolist() == [4, 3, 5, 2]  # S_2, then S_1 minus S_2, then S_0 minus S_1
+    assert rows.rank.tolist() == [-1, -1, 3, 1, 0, 2]
+    # per target row of S_1 (lanes 4, 3, 5) and slot (self, relation 0, relation 1): row + 1 in
+    # [0; x] of the first source, 0 for none: lane 4 reads 3 (r 0) and 5 (r 1), 3 reads 2, 5 reads 4
+    assert rows.table.tolist() == [1, 2, 3, 2, 4, 0, 3, 1, 0]
+    assert rows.extra_slot.numel() == 0 and rows.extra_counts == [0, 0]
+
+
+def test_lane_conv_prefix_is_the_layers_rows():
     torch.manual_seed(0)
     conv = LaneConv(8, 3).eval()
     x = torch.randn(7, 8)
-    index = torch.tensor([[0, 1, 2, 3, 4, 5, 6, 0], [1, 2, 3, 4, 5, 6, 0, 3]])
-    etype = torch.tensor([0, 1, 2, 0, 1, 2, 0, 1])
-    full = conv(x, index, etype)
-    keep = torch.tensor([3, 6])
-    into = (index[1] == 3) | (index[1] == 6)
-    dst = torch.where(index[1][into] == 3, 0, 1)
-    rows = receptive.lane_conv_rows(conv, x, keep, index[0][into], dst, etype[into])
-    torch.testing.assert_close(rows, full[keep], rtol=0, atol=1e-6)
+    # lane 3 reads 2 (r 2), 0 and 5 (both r 1: a slot with two edges), 6 reads 5 (r 2) and 3 (r 0)
+    index = torch.tensor([[0, 1, 2, 3, 4, 5, 6, 0, 5], [1, 2, 3, 4, 5, 6, 0, 3, 3]])
+    etype = torch.tensor([0, 1, 2, 0, 1, 2, 0, 1, 1])
+    needed = torch.zeros(7, dtype=torch.bool)
+    needed[[3, 6]] = True
+    sets = receptive.lane_sets(needed, index, 1)
+    sizes = torch.stack(sets).sum(1).tolist()
+    rows = receptive.nested_rows(sets, sizes, index, etype, 3)
+    assert rows.extra_counts == [1]
+    with torch.no_grad():
+        full = conv(x, index, etype)
+        got = receptive.lane_conv_prefix(conv, x[rows.order], rows, 1)
+    assert rows.order[:2].tolist() == [3, 6]
+    torch.testing.assert_close(got, full[[3, 6]], rtol=0, atol=1e-6)
 
 
 def _scene(lanes: int = 600, seed: int = 3):

@@ -51,22 +51,72 @@ def lane_sets(needed: Tensor, lane_index: Tensor, hops: int) -> list[Tensor]:
     return sets[::-1]
 
 
-def _numbering(mask: Tensor) -> Tensor:
-    """long [L]: the row of each lane among the lanes of ``mask`` (−1 outside it)."""
-    return torch.cumsum(mask, 0).sub_(1).masked_fill_(~mask, -1)
+class NestedRows(NamedTuple):
+    """The lanes of S_0 numbered so that every S_l is a prefix of the rows (S_n first, then
+    S_{n-1} minus S_n, ...; by lane id within each), and the gather plan of the LaneConv layers.
+
+    Layer l's input x holds the rows of S_{l-1}, its output those of S_l: the target rows
+    0..|S_l|-1 are rows of x too, and every source of an edge into S_l is a row of x. Over
+    ``[0; x]`` (row 0 a zero row, row i + 1 = x[i]) the layer's input to its Linear, the
+    reference's ``cat[x, Σ_{j ∈ N_r(i)} x_j for r = 1..R]``, is one row selection: ``table``
+    holds, per target row i and slot s (0: i itself, r: relation r), the row of the slot's first
+    source (0: none), and the slots with more edges add the others (``extra_*``, in the
+    reference's edge order).
+
+    Attributes:
+        order: long [|S_0|] lane id of each row.
+        rank: long [L] row of each lane (−1 outside S_0).
+        sizes: |S_0|, ..., |S_n|.
+        table: long [|S_1| · (R+1)], row ``i·(R+1) + s``.
+        extra_slot, extra_src: long [X] the flat slot of each further edge (sorted) and its
+            source row in ``[0; x]``.
+        extra_counts: per layer l = 1..n, the further edges into S_l (a prefix of ``extra_*``).
+    """
+
+    order: Tensor
+    rank: Tensor
+    sizes: list[int]
+    table: Tensor
+    extra_slot: Tensor
+    extra_src: Tensor
+    extra_counts: list[int]
 
 
-def lane_conv_rows(conv: LaneConv, x: Tensor, keep: Tensor, src: Tensor, dst: Tensor,
-                   edge_type: Tensor) -> Tensor:
-    """``conv`` at some rows only: x [P, C] on the input lanes, keep long [T] (their rows in x),
-    src long [E] (rows in x), dst long [E] (0..T-1) and edge_type [E] of every edge into the kept
-    lanes -> [T, C], the layer's output at those lanes (LaneConv.forward's formula)."""
-    t, r, c = keep.numel(), conv.num_relations, conv.channels
-    agg = x.new_zeros(t * r, c).index_add_(0, dst * r + edge_type, x.index_select(0, src))
-    x_keep = x.index_select(0, keep)
-    w = conv.lin.weight  # [C, (R+1) C]: W_self, then W_1 ... W_R (no concatenated copy of x)
-    y = torch.addmm(F.linear(x_keep, w[:, :c]), agg.view(t, r * c), w[:, c:].t())
-    return conv.fuse_block(y, x_keep)
+def nested_rows(sets: list[Tensor], sizes: list[int], lane_index: Tensor, lane_type: Tensor,
+                num_relations: int) -> NestedRows:
+    """:class:`NestedRows` of the lane sets (:func:`lane_sets`: masks [L], S_0 ⊇ ... ⊇ S_n) with
+    ``sizes`` their sizes, over the typed lane edges ``lane_index`` [2, E], ``lane_type`` [E]."""
+    slots = num_relations + 1
+    held = torch.stack(sets).sum(0)  # [L]: lane ∈ S_l ⟺ held > l
+    order = torch.sort(held, descending=True, stable=True).indices[:sizes[0]]
+    rank = torch.full_like(held, -1).index_put_((order,), torch.arange(sizes[0], device=held.device))
+    edges = torch.cat([lane_index, lane_type[None]])[:, held[lane_index[1]] > 1]  # into S_1
+    slot, by_slot = torch.sort(rank[edges[1]] * slots + 1 + edges[2], stable=True)
+    src = rank[edges[0]].index_select(0, by_slot) + 1
+    first = torch.ones_like(slot, dtype=torch.bool)
+    first[1:] = slot[1:] != slot[:-1]
+    table = torch.zeros(sizes[1] * slots, dtype=torch.long, device=held.device)
+    table[::slots] = torch.arange(1, sizes[1] + 1, device=held.device)  # slot 0: the lane itself
+    table[slot[first]] = src[first]
+    extra = ~first
+    extra_slot, extra_src = slot[extra], src[extra]
+    bounds = torch.tensor([t * slots for t in sizes[1:]], device=held.device)
+    counts = torch.searchsorted(extra_slot, bounds).tolist()
+    return NestedRows(order, rank, sizes, table, extra_slot, extra_src, counts)
+
+
+def lane_conv_prefix(conv: LaneConv, x: Tensor, rows: NestedRows, layer: int) -> Tensor:
+    """Layer ``layer`` (1..n) of the map encoder on the rows of S_{layer-1} (x [|S_{layer-1}|, C],
+    :class:`NestedRows` order) -> its output [|S_layer|, C] at S_layer: LaneConv.forward's
+    formula, the relation sums as the reference's, in its edge order."""
+    t, slots, c = rows.sizes[layer], conv.num_relations + 1, conv.channels
+    xz = torch.cat([x.new_zeros(1, c), x])
+    inputs = xz.index_select(0, rows.table[:t * slots])  # [t·(R+1), C]: x_i, then the sums
+    k = rows.extra_counts[layer - 1]
+    if k:
+        inputs.index_add_(0, rows.extra_slot[:k], xz.index_select(0, rows.extra_src[:k]))
+    y = F.linear(inputs.view(t, slots * c), conv.lin.weight)
+    return conv.fuse_block(y, x[:t])
 
 
 def applies(convs: nn.Module, lane_x: Tensor, return_attention: bool) -> bool:
@@ -95,24 +145,22 @@ def needed_lanes_map_encoder(encoder: nn.Module, lane_x: Tensor, agent_feat: Ten
         return None
     convs = list(encoder.convs)
     sets = lane_sets(needed, lane_index, len(convs))
-    if int(torch.stack(sets[1:]).sum()) > MAX_SHARE * len(convs) * num_lanes:
+    sizes = torch.stack(sets).sum(1).tolist()
+    if sum(sizes[1:]) > MAX_SHARE * len(convs) * num_lanes:
         return None  # (nearly) every lane is read: the whole fused encoder is as fast
-    rows = [_numbering(s) for s in sets]
-    first = sets[0].nonzero().squeeze(1)
-    m = encoder.lane_inputs(lane_x.index_select(0, first))
+    rows = nested_rows(sets, sizes, lane_index, lane_type, convs[0].num_relations)
+    m = encoder.lane_inputs(lane_x.index_select(0, rows.order))
     if encoder.fusion is not None:
         into = sets[0][a2l_index[1]]
-        ei = torch.stack([a2l_index[0][into], rows[0][a2l_index[1][into]]])
+        ei = torch.stack([a2l_index[0][into], rows.rank[a2l_index[1][into]]])
         m, _ = encoder.fusion(agent_feat, m, ei, a2l_attr[into], False)
     for layer, conv in enumerate(convs, 1):
-        into = sets[layer][lane_index[1]]
-        src, dst = lane_index[0][into], lane_index[1][into]
-        keep = rows[layer - 1][sets[layer]]
-        m = lane_conv_rows(conv, m, keep, rows[layer - 1][src], rows[layer][dst], lane_type[into])
-    last = rows[-1]
+        m = lane_conv_prefix(conv, m, rows, layer)
+    last = rows.rank
     l2a = torch.stack([last[l2a_index[0]], l2a_index[1]])
     l2m_out = None if l2m is None else (torch.stack([last[l2m[0][0]], l2m[0][1]]), l2m[1])
     return PrunedLanes(m, l2a, l2m_out)
 
 
-__all__ = ["MAX_SHARE", "PrunedLanes", "applies", "lane_conv_rows", "lane_sets", "needed_lanes_map_encoder"]
+__all__ = ["MAX_SHARE", "NestedRows", "PrunedLanes", "applies", "lane_conv_prefix", "lane_sets", "needed_lanes_map_encoder",
+           "nested_rows"]
