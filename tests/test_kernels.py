@@ -4,6 +4,7 @@ scene's forecast never depends on the other scenes of its batch. Runs on every a
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import pytest
 import torch
@@ -213,9 +214,11 @@ def test_a_scene_does_not_depend_on_the_others_in_its_batch(kernels: str, device
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_fused_block_with_copies_matches_reference_on_repeated_edges(device: str):
+@pytest.mark.parametrize("chunk_edges", [None, 50])  # copies as column blocks; repeated edges, recomputed
+def test_fused_block_with_copies_matches_reference_on_repeated_edges(device: str, chunk_edges: Optional[int]):
     torch.manual_seed(0)
-    block = InteractionBlock(2, 16, 24, hidden=32).double().to(device)
+    options = {} if chunk_edges is None else dict(recompute=True, chunk_edges=chunk_edges)
+    block = InteractionBlock(2, 16, 24, hidden=32, **options).double().to(device)
     k, n, lanes = 3, 5, 20
     pair = torch.randperm(lanes * n)[:40]  # distinct (lane, agent) pairs; agent 4 may have none
     ei = torch.stack([pair // n, pair % n]).to(device)

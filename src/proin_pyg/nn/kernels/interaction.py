@@ -27,7 +27,7 @@ from torch.utils.checkpoint import checkpoint as recompute_in_backward
 
 from ..interaction import InteractionBlock, InteractionConv
 from .base import use_fused
-from .sparse import EdgeSet, spmm
+from .sparse import EdgeSet, shared_edge_set, spmm
 
 
 class Folded(NamedTuple):
@@ -62,7 +62,7 @@ def fold(conv: InteractionConv) -> Folded:
               conv.phi2.lin1.weight, conv.phi2.lin1.bias, conv.phi2.lin2.weight,
               conv.phi2.lin2.bias, conv.phi3.lin1.weight, conv.phi3.lin1.bias]
     key = tuple((p.data_ptr(), p._version, p.dtype) for p in params)
-    sums = torch.stack([p.detach().sum() for p in params])
+    sums = torch.stack([p.sum() for p in params])  # no graph: autograd records nothing here
     hit = _CACHE.get(conv)
     if hit is not None and hit[0] == key and torch.equal(hit[1], sums):
         return hit[2]
@@ -91,7 +91,7 @@ def _fold(conv: InteractionConv) -> Folded:
 def interaction(conv: InteractionConv, x_src: Tensor, x_dst: Tensor, edge_index: Tensor,
                 edge_attr: Tensor, return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
     """One layer: (a' [Nd, hidden] before the post block, α [E, hidden] in input order or None)."""
-    edges = EdgeSet(edge_index, x_src.size(0), x_dst.size(0))
+    edges = shared_edge_set(edge_index, x_src.size(0), x_dst.size(0))
     out, alpha = attend(conv, x_src, x_dst, edges, edges.sort(edge_attr), return_attention)
     return out, (edges.unsort(alpha) if alpha is not None else None)
 
@@ -100,28 +100,42 @@ def interaction_block(layers: Sequence[InteractionConv], x_src: Tensor, x_dst: T
                       edge_index: Tensor, edge_attr: Tensor, return_attention: bool,
                       copies: int) -> tuple[Tensor, list[Tensor]]:
     """:class:`~proin_pyg.nn.interaction.InteractionBlock` on one sorted :class:`EdgeSet` shared
-    by its layers; with ``copies`` > 1 the repeated edges are never materialised per feature."""
-    base = EdgeSet(edge_index, x_src.size(0), x_dst.size(0) // copies)
+    by its layers; with ``copies`` > 1 the repeated edges are never materialised per feature.
+
+    With ``copies`` = K the K targets i·K + c of an edge's target i are K column blocks of one
+    row per edge (:func:`attend` with ``copies``): every gather, max and sum runs on the E edges
+    of ``edge_index`` with K·hidden columns. Where a layer recomputes chunks of edges in the
+    backward pass (``recompute`` with more than ``chunk_edges`` repeated edges), the edges are
+    repeated instead (:meth:`EdgeSet.repeat_targets`)."""
+    base = shared_edge_set(edge_index, x_src.size(0), x_dst.size(0) // copies)
     attr = base.sort(edge_attr)  # per sorted edge; with copies, per group of K copies
-    edges, order = base, None
-    if copies > 1:
+    edges, order, wide = base, None, 1
+    if copies > 1 and not any(layer.recompute and base.num_edges * copies > layer.chunk_edges
+                              for layer in layers):
+        wide = copies
+    elif copies > 1:
         edges, rep = base.repeat_targets(copies)
         if return_attention:  # the weights in repeat_targets' (the reference's) edge order
             order = base.perm.index_select(0, rep) * copies + edges.dst % copies
     weights: list[Tensor] = []
     for layer in layers:
-        out, alpha = attend(layer, x_src, x_dst, edges, attr, return_attention)
+        out, alpha = attend(layer, x_src, x_dst, edges, attr, return_attention, wide)
         x_dst = layer.finish(out, x_dst)
         if alpha is not None:
-            weights.append(edges.unsort(alpha) if copies == 1 else
-                           torch.empty_like(alpha).index_copy_(0, order, alpha))
+            if order is not None:
+                weights.append(torch.empty_like(alpha).index_copy_(0, order, alpha))
+            else:  # [E·K, h] rows e·K + c, e in sorted order: the reference's order once unsorted
+                weights.append(edges.unsort(alpha.view(edges.num_edges, -1)).view(alpha.shape))
     return x_dst, weights
 
 
 def attend(conv: InteractionConv, x_src: Tensor, x_dst: Tensor, edges: EdgeSet, attr: Tensor,
-           return_attention: bool) -> tuple[Tensor, Optional[Tensor]]:
+           return_attention: bool, copies: int = 1) -> tuple[Tensor, Optional[Tensor]]:
     """a' = Σ_j α_ij g_ij W3 + a_i W2 on sorted edges; ``attr`` [E, 2] per sorted edge, or [G, 2]
-    per group of ``edges.group_op``. α in sorted edge order."""
+    per group of ``edges.group_op``. α in sorted edge order.
+
+    With ``copies`` = K, ``x_dst`` holds K rows i·K + c per target i of ``edges``, each attending
+    over i's edges: the per-edge rows are [E·K, h] (row e·K + c), and α comes that way."""
     fw = fold(conv)
     dst_part = F.linear(x_dst, fw.dst, fw.dst_bias)  # [Nd, h]
     src_part: Optional[Tensor] = F.linear(x_src, fw.src)  # [Ns, h]
@@ -129,10 +143,14 @@ def attend(conv: InteractionConv, x_src: Tensor, x_dst: Tensor, edges: EdgeSet, 
     if edges.group_src is not None:  # groups share their source: add its part once per group
         edge_part = edge_part.add_(edges.gather_group_src(src_part))
         src_part = None
-    if conv.recompute and edges.num_edges > conv.chunk_edges:
+    elif copies > 1:  # the K copies of an edge share its source: add its part once per edge
+        edge_part = edge_part.add_(edges.gather_src(src_part))
+        src_part = None
+    if conv.recompute and edges.num_edges * copies > conv.chunk_edges:
         out, alpha = _chunked(conv, src_part, dst_part, edge_part, edges, fw, return_attention)
     else:
-        out, alpha = _softmax_sum(conv, src_part, dst_part, edge_part, edges, fw, return_attention)
+        out, alpha = _softmax_sum(conv, src_part, dst_part, edge_part, edges, fw, return_attention,
+                                  copies)
     return out + F.linear(x_dst, conv.w2.weight), alpha
 
 
@@ -163,30 +181,40 @@ def _chunked(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Tensor
 
 
 def _softmax_sum(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Tensor,
-                 edge_part: Tensor, edges: EdgeSet, fw: Folded, return_attention: bool
-                 ) -> tuple[Tensor, Optional[Tensor]]:
-    """Σ_j e_ij v_ij / Σ_j e_ij with e = exp(logit − max over the target's own edges)."""
-    pre = edges.gather_dst(dst_part)
-    if src_part is not None:
-        pre.add_(edges.gather_src(src_part))
-    pre.add_(spmm(edges.group_op, edge_part) if edges.group_op is not None else edge_part)
+                 edge_part: Tensor, edges: EdgeSet, fw: Folded, return_attention: bool,
+                 copies: int = 1) -> tuple[Tensor, Optional[Tensor]]:
+    """Σ_j e_ij v_ij / Σ_j e_ij with e = exp(logit − max over the target's own edges).
+
+    With ``copies`` = K (``src_part`` None, ``edge_part`` [E, h] per edge): target i's K rows
+    of ``dst_part`` [Nd·K, h] are K column blocks of one [Nd, K·h] row, so every per-target
+    gather, max and sum runs on the E edges with K·h columns; the per-edge rows [E·K, h] go
+    through the norms and Linears; the result is [Nd·K, h] again."""
+    h = dst_part.size(1)
+    if copies > 1:
+        wide = edges.gather_dst(dst_part.view(-1, copies * h)).view(-1, copies, h)
+        pre = (wide + edge_part.unsqueeze(1)).view(-1, h)  # [E·K, h], row e·K + c
+    else:
+        pre = edges.gather_dst(dst_part)
+        if src_part is not None:
+            pre.add_(edges.gather_src(src_part))
+        pre.add_(spmm(edges.group_op, edge_part) if edges.group_op is not None else edge_part)
     hid = F.relu_(conv.phi2.norm(pre))
     z = F.linear(hid, fw.logit, fw.logit_bias)
-    value = F.linear(hid, fw.value)  # its bias fw.value_bias is added after the sum
-    logit = F.linear(F.relu_(conv.phi3.norm(z)), conv.phi3.lin2.weight)
+    value = F.linear(hid, fw.value).view(-1, copies * h)  # its bias fw.value_bias is added after the sum
+    logit = F.linear(F.relu_(conv.phi3.norm(z)), conv.phi3.lin2.weight).view(-1, copies * h)
     # a per-(target, channel) shift leaves the softmax and its gradient unchanged; each target's
     # own max keeps its largest term at exp(0) = 1, whatever the other targets (scenes) hold
     shift = edges.segment_max(logit).index_select(0, edges.dst)
     e = logit.sub_(shift).exp_()  # in place: the linear's backward does not need its output
-    den = edges.scatter_sum(e)  # [Nd, h]; >= 1 (the max term is exp(0)), 0 for targets without edges
-    has_edges = (edges.ptr[1:] > edges.ptr[:-1]).unsqueeze(1)  # bool [Nd, 1]
+    den = edges.scatter_sum(e)  # [Nd, K·h]; >= 1 (the max term is exp(0)), 0 for targets without edges
     # masked, not clamped: a target without edges divides its zero sum by 1, in any dtype (a
     # clamp at 1e-30 is 0 in float16, where a GPU keeps these sums: 0/0 = NaN)
-    den = den.masked_fill(~has_edges, 1.0)
+    den = den.masked_fill(edges.no_edges(), 1.0)
     weighted = value.mul_(e) if not torch.is_grad_enabled() else e * value  # in place: inference
-    out = torch.addcmul(edges.scatter_sum(weighted) / den, has_edges.to(den.dtype), fw.value_bias)
-    alpha = (e / den.index_select(0, edges.dst)).detach() if return_attention else None
-    return out, alpha
+    bias = fw.value_bias if copies == 1 else fw.value_bias.repeat(copies)
+    out = torch.addcmul(edges.scatter_sum(weighted) / den, edges.has_edges(den.dtype), bias)
+    alpha = (e / den.index_select(0, edges.dst)).detach().view(-1, h) if return_attention else None
+    return out.view(-1, h), alpha
 
 
 class FusedInteractionConv(InteractionConv):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import warnings
+from collections import OrderedDict
 from typing import Any, Optional
 
 import torch
@@ -183,6 +184,8 @@ class EdgeSet:
         self.group_op: Optional[SparseOp] = None
         self.group_src: Optional[SparseOp] = None
         self._chunks: dict[int, list[tuple[int, int, "EdgeSet"]]] = {}
+        self._repeated: dict[int, tuple["EdgeSet", Tensor]] = {}
+        self._masks: dict[Any, Tensor] = {}
 
     def _group_src_op(self, group_src: Tensor) -> SparseOp:
         """Row selection of the source feature of each group (groups sharing one source)."""
@@ -204,8 +207,13 @@ class EdgeSet:
 
         Returns:
             (edges over ``num_dst * k`` targets, base [E·k] index of each new sorted edge into
-            this set's sorted edges: new attr = sorted attr[base]).
+            this set's sorted edges: new attr = sorted attr[base]); built once per ``k``.
         """
+        if k not in self._repeated:
+            self._repeated[k] = self._repeat_targets(k)
+        return self._repeated[k]
+
+    def _repeat_targets(self, k: int) -> tuple["EdgeSet", Tensor]:
         counts = self.ptr[1:] - self.ptr[:-1]  # [Nd]
         dst = torch.arange(self.num_dst * k, device=self.ptr.device).repeat_interleave(
             counts.repeat_interleave(k), output_size=self.num_edges * k)
@@ -259,13 +267,28 @@ class EdgeSet:
         """[E, C] -> [Nd, C], sum over each target's edges."""
         return spmm(self._scatter_dst, msg)
 
+    def has_edges(self, dtype: torch.dtype = torch.bool) -> Tensor:
+        """[Nd, 1]: whether each target has an edge (in ``dtype``: 1 / 0), built once per dtype."""
+        if dtype not in self._masks:
+            has = (self.ptr[1:] > self.ptr[:-1]).unsqueeze(1)
+            self._masks[dtype] = has if dtype == torch.bool else has.to(dtype)
+        return self._masks[dtype]
+
+    def no_edges(self) -> Tensor:
+        """bool [Nd, 1]: the targets without edges (built once)."""
+        if "none" not in self._masks:
+            self._masks["none"] = ~self.has_edges()
+        return self._masks["none"]
+
     def segment_max(self, x: Tensor) -> Tensor:
         """[E, C] -> [Nd, C] max over each target's edges (no gradient; -inf for targets without
         edges). A scatter-reduce, not ``torch.segment_reduce`` (slower on a CPU: docs/performance.md,
         "Measured and not kept"; no bench script measures it)."""
         with torch.no_grad():
             out = x.new_full((self.num_dst, x.size(1)), float("-inf"))
-            return out.scatter_reduce_(0, self.dst[:, None].expand_as(x), x, "amax")
+            if "dst" not in self._masks:
+                self._masks["dst"] = self.dst[:, None]
+            return out.scatter_reduce_(0, self._masks["dst"].expand_as(x), x, "amax")
 
     def sort(self, edge_values: Tensor) -> Tensor:
         """Values [E, *] in the original edge order -> sorted order."""
@@ -276,6 +299,37 @@ class EdgeSet:
         if self._identity:
             return edge_values
         return torch.empty_like(edge_values).index_copy_(0, self.perm, edge_values)
+
+
+#: the edge sets last built by :func:`shared_edge_set`: (id of the edge_index tensor, inference
+#: mode) -> (that tensor, a copy of its values, num_src, num_dst, its EdgeSet)
+_SHARED: "OrderedDict[tuple[int, bool], tuple[Tensor, Tensor, int, int, EdgeSet]]" = OrderedDict()
+SHARED_EDGE_SETS = 8  #: how many :func:`shared_edge_set` keeps (a forward reads 3 edge types)
+
+
+def shared_edge_set(edge_index: Tensor, num_src: int, num_dst: int) -> EdgeSet:
+    """``EdgeSet(edge_index, num_src, num_dst)``, built once for the blocks that read the same
+    tensor (M2A_e, M2A_s and M2A_m all read the lane -> agent edges).
+
+    The last :data:`SHARED_EDGE_SETS` are kept with a reference to their tensor and a copy of its
+    values; one is reused for the same tensor object holding the same values (an in-place edit
+    is seen: inference tensors have no version counter), the same node counts, and calls both
+    inside ``torch.inference_mode`` or both outside it (its tensors cannot be saved for a
+    backward pass). Another tensor with equal values gets its own: nothing is shared across
+    scenes that are not the same objects.
+    """
+    key = (id(edge_index), torch.is_inference_mode_enabled())
+    hit = _SHARED.get(key)
+    if (hit is not None and hit[0] is edge_index and hit[2:4] == (num_src, num_dst)
+            and hit[1].shape == edge_index.shape and torch.equal(hit[1], edge_index)):
+        _SHARED.move_to_end(key)
+        return hit[4]
+    edges = EdgeSet(edge_index, num_src, num_dst)
+    _SHARED[key] = (edge_index, edge_index.clone(), num_src, num_dst, edges)
+    _SHARED.move_to_end(key)
+    while len(_SHARED) > SHARED_EDGE_SETS:
+        _SHARED.popitem(last=False)
+    return edges
 
 
 class LaneAdjacency:
