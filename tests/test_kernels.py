@@ -271,13 +271,14 @@ def test_fused_laneconv_sparse_relations_match_reference(sparse_below: float, de
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_fused_layers_match_reference_gradients_in_float64(device: str):
+@pytest.mark.parametrize("num_dst, num_edges", [(11, 120), (40, 25)])  # fewer edges than targets: per edge
+def test_fused_layers_match_reference_gradients_in_float64(device: str, num_dst: int, num_edges: int):
     torch.manual_seed(0)
     conv = InteractionConv(16, 24, hidden=32).double().to(device)
     x_src = torch.randn(30, 16, dtype=torch.double, device=device, requires_grad=True)
-    x_dst = torch.randn(11, 24, dtype=torch.double, device=device, requires_grad=True)
-    ei = torch.stack([torch.randint(0, 30, (120,)), torch.randint(0, 10, (120,))]).to(device)
-    ea = torch.randn(120, 2, dtype=torch.double, device=device) * 5
+    x_dst = torch.randn(num_dst, 24, dtype=torch.double, device=device, requires_grad=True)
+    ei = torch.stack([torch.randint(0, 30, (num_edges,)), torch.randint(0, num_dst - 1, (num_edges,))]).to(device)
+    ea = torch.randn(num_edges, 2, dtype=torch.double, device=device) * 5
     grads, outs = [], []
     for kernels in ("fused", "reference"):
         set_backend(conv, kernels)

@@ -137,7 +137,10 @@ def attend(conv: InteractionConv, x_src: Tensor, x_dst: Tensor, edges: EdgeSet, 
     With ``copies`` = K, ``x_dst`` holds K rows i·K + c per target i of ``edges``, each attending
     over i's edges: the per-edge rows are [E·K, h] (row e·K + c), and α comes that way."""
     fw = fold(conv)
-    dst_part = F.linear(x_dst, fw.dst, fw.dst_bias)  # [Nd, h]
+    chunked = conv.recompute and edges.num_edges * copies > conv.chunk_edges
+    # fewer edges than targets (agent -> lane): the target part per edge, not per target
+    per_edge = copies == 1 and not chunked and edges.num_edges < x_dst.size(0)
+    dst_part = F.linear(edges.gather_dst(x_dst) if per_edge else x_dst, fw.dst, fw.dst_bias)  # [Nd or E, h]
     src_part: Optional[Tensor] = F.linear(x_src, fw.src)  # [Ns, h]
     edge_part = F.linear(conv.phi1.hidden(attr), fw.edge)  # [E or G, h]
     if edges.group_src is not None:  # groups share their source: add its part once per group
@@ -146,11 +149,11 @@ def attend(conv: InteractionConv, x_src: Tensor, x_dst: Tensor, edges: EdgeSet, 
     elif copies > 1:  # the K copies of an edge share its source: add its part once per edge
         edge_part = edge_part.add_(edges.gather_src(src_part))
         src_part = None
-    if conv.recompute and edges.num_edges * copies > conv.chunk_edges:
+    if chunked:
         out, alpha = _chunked(conv, src_part, dst_part, edge_part, edges, fw, return_attention)
     else:
         out, alpha = _softmax_sum(conv, src_part, dst_part, edge_part, edges, fw, return_attention,
-                                  copies)
+                                  copies, per_edge)
     return out + F.linear(x_dst, conv.w2.weight), alpha
 
 
@@ -182,8 +185,10 @@ def _chunked(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Tensor
 
 def _softmax_sum(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Tensor,
                  edge_part: Tensor, edges: EdgeSet, fw: Folded, return_attention: bool,
-                 copies: int = 1) -> tuple[Tensor, Optional[Tensor]]:
+                 copies: int = 1, dst_per_edge: bool = False) -> tuple[Tensor, Optional[Tensor]]:
     """Σ_j e_ij v_ij / Σ_j e_ij with e = exp(logit − max over the target's own edges).
+
+    ``dst_per_edge``: ``dst_part`` is [E, h], already per sorted edge (else [Nd, h], gathered).
 
     With ``copies`` = K (``src_part`` None, ``edge_part`` [E, h] per edge): target i's K rows
     of ``dst_part`` [Nd·K, h] are K column blocks of one [Nd, K·h] row, so every per-target
@@ -194,7 +199,7 @@ def _softmax_sum(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Te
         wide = edges.gather_dst(dst_part.view(-1, copies * h)).view(-1, copies, h)
         pre = (wide + edge_part.unsqueeze(1)).view(-1, h)  # [E·K, h], row e·K + c
     else:
-        pre = edges.gather_dst(dst_part)
+        pre = dst_part if dst_per_edge else edges.gather_dst(dst_part)
         if src_part is not None:
             pre.add_(edges.gather_src(src_part))
         pre.add_(spmm(edges.group_op, edge_part) if edges.group_op is not None else edge_part)
