@@ -19,7 +19,7 @@ from proin_pyg.nn.kernels import (FusedInteractionBlock, FusedInteractionConv, F
                                   FusedLaneConvs, backend_of, interaction_block, lane_conv,
                                   set_backend)
 from proin_pyg.nn.kernels.laneconv import adjacency
-from proin_pyg.nn.kernels.sparse import EdgeSet, LaneAdjacency, SparseOp, spmm
+from proin_pyg.nn.kernels.sparse import EdgeSet, LaneAdjacency, SparseOp, shared_edge_set, spmm
 from proin_pyg.nn.laneconv import lane_relations, stack_relations
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -398,6 +398,20 @@ def test_repeat_targets_lists_every_edge_once_per_copy():
     plain, attr = repeat_targets(ei, torch.arange(5.0)[:, None], 2)
     assert plain.t().tolist() == [[j, i * 2 + c] for j, i in ei.t().tolist() for c in range(2)]
     assert attr.flatten().tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
+
+
+def test_a_shared_edge_set_is_reused_only_for_the_same_unchanged_tensor():
+    ei = torch.tensor([[0, 1, 2, 3], [1, 0, 1, 0]])
+    first = shared_edge_set(ei, 4, 2)
+    assert shared_edge_set(ei, 4, 2) is first  # same tensor, same values, same node counts
+    assert shared_edge_set(ei, 4, 3) is not first  # other node counts
+    assert shared_edge_set(ei.clone(), 4, 2) is not first  # equal values, another tensor
+    with torch.inference_mode():  # its tensors could not be saved for a backward pass outside
+        assert shared_edge_set(ei, 4, 2) is not first
+    ei[1, 0] = 0  # edited in place: the edges into target 0 are now 0, 1 and 3
+    edited = shared_edge_set(ei, 4, 2)
+    assert edited is not first
+    assert edited.ptr.tolist() == [0, 3, 4] and edited.src.tolist() == [0, 1, 3, 2]
 
 
 def test_edge_chunks_cover_every_edge_once():

@@ -319,17 +319,18 @@ def shared_edge_set(edge_index: Tensor, num_src: int, num_dst: int) -> EdgeSet:
     scenes that are not the same objects.
     """
     key = (id(edge_index), torch.is_inference_mode_enabled())
-    hit = _SHARED.get(key)
-    if (hit is not None and hit[0] is edge_index and hit[2:4] == (num_src, num_dst)
+    hit = _SHARED.pop(key, None)  # pop and put back: the most recent last, no lookup to race
+    if not (hit is not None and hit[0] is edge_index and hit[2:4] == (num_src, num_dst)
             and hit[1].shape == edge_index.shape and torch.equal(hit[1], edge_index)):
-        _SHARED.move_to_end(key)
-        return hit[4]
-    edges = EdgeSet(edge_index, num_src, num_dst)
-    _SHARED[key] = (edge_index, edge_index.clone(), num_src, num_dst, edges)
-    _SHARED.move_to_end(key)
+        hit = (edge_index, edge_index.clone(), num_src, num_dst,
+               EdgeSet(edge_index, num_src, num_dst))
+    _SHARED[key] = hit
     while len(_SHARED) > SHARED_EDGE_SETS:
-        _SHARED.popitem(last=False)
-    return edges
+        try:
+            _SHARED.popitem(last=False)
+        except KeyError:  # emptied meanwhile (another thread)
+            break
+    return hit[4]
 
 
 class LaneAdjacency:
