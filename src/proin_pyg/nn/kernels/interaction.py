@@ -196,20 +196,26 @@ def _softmax_sum(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Te
     through the norms and Linears; the result is [Nd·K, h] again."""
     h = dst_part.size(1)
     if copies > 1:
-        wide = edges.gather_dst(dst_part.view(-1, copies * h)).view(-1, copies, h)
-        pre = (wide + edge_part.unsqueeze(1)).view(-1, h)  # [E·K, h], row e·K + c
+        pre = edges.gather_dst(dst_part.view(-1, copies * h)).view(-1, copies, h)
+        pre = pre.add_(edge_part.unsqueeze(1)).view(-1, h)  # [E·K, h], row e·K + c; in place: a fresh gather
     else:
         pre = dst_part if dst_per_edge else edges.gather_dst(dst_part)
         if src_part is not None:
             pre.add_(edges.gather_src(src_part))
         pre.add_(spmm(edges.group_op, edge_part) if edges.group_op is not None else edge_part)
     hid = F.relu_(conv.phi2.norm(pre))
-    z = F.linear(hid, fw.logit, fw.logit_bias)
-    value = F.linear(hid, fw.value).view(-1, copies * h)  # its bias fw.value_bias is added after the sum
-    logit = F.linear(F.relu_(conv.phi3.norm(z)), conv.phi3.lin2.weight).view(-1, copies * h)
+    if torch.is_grad_enabled():
+        z = F.linear(hid, fw.logit, fw.logit_bias)
+        value = F.linear(hid, fw.value).view(-1, copies * h)  # its bias fw.value_bias is added after the sum
+        logit = F.linear(F.relu_(conv.phi3.norm(z)), conv.phi3.lin2.weight).view(-1, copies * h)
+        shift = edges.segment_max(logit).index_select(0, edges.dst)
+    else:  # the same products into the dead per-edge buffers: fewer fresh pages to fault in
+        z = torch.addmm(fw.logit_bias, hid, fw.logit.t(), out=pre)
+        value = F.linear(hid, fw.value).view(-1, copies * h)
+        logit = torch.mm(F.relu_(conv.phi3.norm(z)), conv.phi3.lin2.weight.t(), out=hid).view(-1, copies * h)
+        shift = torch.index_select(edges.segment_max(logit), 0, edges.dst, out=z.view(-1, copies * h))
     # a per-(target, channel) shift leaves the softmax and its gradient unchanged; each target's
     # own max keeps its largest term at exp(0) = 1, whatever the other targets (scenes) hold
-    shift = edges.segment_max(logit).index_select(0, edges.dst)
     e = logit.sub_(shift).exp_()  # in place: the linear's backward does not need its output
     den = edges.scatter_sum(e)  # [Nd, K·h]; >= 1 (the max term is exp(0)), 0 for targets without edges
     # masked, not clamped: a target without edges divides its zero sum by 1, in any dtype (a
