@@ -1,7 +1,7 @@
 """Batch-1 latency per runtime, side by side, and where the time goes (issue 25, item 4).
 
     python -m bench --only latency [--iters 40] [--threads 1,2]
-    python bench/latency.py [--iters 40] [--threads 1,2] [--no-compile] [--no-onnx]
+    python bench/latency.py [--iters 40] [--threads 1,2] [--no-compile] [--no-onnx] [--keep-freed-memory]
 
 One real AV1 scene and one real AV2 scene ($PROIN_SHARED_DATA), hidden 128, batch 1, under
 ``torch.inference_mode``. Rows (one process, the same weights): torch eager with the reference
@@ -170,7 +170,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--no-onnx", action="store_true")
+    ap.add_argument("--keep-freed-memory", action="store_true",
+                    help="glibc keeps freed blocks for reuse (proin_pyg.memory.keep_freed_memory): big "
+                         "per-edge tensors are not page-faulted in again on every call")
     args = ap.parse_args(argv)
+    if args.keep_freed_memory:
+        from proin_pyg.memory import keep_freed_memory
+        print(f"keep_freed_memory: {'applied' if keep_freed_memory() else 'not applied (not glibc, or set by the user)'}")
     threads = [int(t) for t in args.threads.split(",")]
     rows = []
     profiles = {}
