@@ -4,6 +4,7 @@ scene's forecast never depends on the other scenes of its batch. Runs on every a
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import pytest
 import torch
@@ -18,7 +19,7 @@ from proin_pyg.nn.kernels import (FusedInteractionBlock, FusedInteractionConv, F
                                   FusedLaneConvs, backend_of, interaction_block, lane_conv,
                                   set_backend)
 from proin_pyg.nn.kernels.laneconv import adjacency
-from proin_pyg.nn.kernels.sparse import EdgeSet, LaneAdjacency, SparseOp, spmm
+from proin_pyg.nn.kernels.sparse import EdgeSet, LaneAdjacency, SparseOp, shared_edge_set, spmm
 from proin_pyg.nn.laneconv import lane_relations, stack_relations
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -213,9 +214,11 @@ def test_a_scene_does_not_depend_on_the_others_in_its_batch(kernels: str, device
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_fused_block_with_copies_matches_reference_on_repeated_edges(device: str):
+@pytest.mark.parametrize("chunk_edges", [None, 50])  # copies as column blocks; repeated edges, recomputed
+def test_fused_block_with_copies_matches_reference_on_repeated_edges(device: str, chunk_edges: Optional[int]):
     torch.manual_seed(0)
-    block = InteractionBlock(2, 16, 24, hidden=32).double().to(device)
+    options = {} if chunk_edges is None else dict(recompute=True, chunk_edges=chunk_edges)
+    block = InteractionBlock(2, 16, 24, hidden=32, **options).double().to(device)
     k, n, lanes = 3, 5, 20
     pair = torch.randperm(lanes * n)[:40]  # distinct (lane, agent) pairs; agent 4 may have none
     ei = torch.stack([pair // n, pair % n]).to(device)
@@ -268,13 +271,14 @@ def test_fused_laneconv_sparse_relations_match_reference(sparse_below: float, de
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_fused_layers_match_reference_gradients_in_float64(device: str):
+@pytest.mark.parametrize("num_dst, num_edges", [(11, 120), (40, 25)])  # fewer edges than targets: per edge
+def test_fused_layers_match_reference_gradients_in_float64(device: str, num_dst: int, num_edges: int):
     torch.manual_seed(0)
     conv = InteractionConv(16, 24, hidden=32).double().to(device)
     x_src = torch.randn(30, 16, dtype=torch.double, device=device, requires_grad=True)
-    x_dst = torch.randn(11, 24, dtype=torch.double, device=device, requires_grad=True)
-    ei = torch.stack([torch.randint(0, 30, (120,)), torch.randint(0, 10, (120,))]).to(device)
-    ea = torch.randn(120, 2, dtype=torch.double, device=device) * 5
+    x_dst = torch.randn(num_dst, 24, dtype=torch.double, device=device, requires_grad=True)
+    ei = torch.stack([torch.randint(0, 30, (num_edges,)), torch.randint(0, num_dst - 1, (num_edges,))]).to(device)
+    ea = torch.randn(num_edges, 2, dtype=torch.double, device=device) * 5
     grads, outs = [], []
     for kernels in ("fused", "reference"):
         set_backend(conv, kernels)
@@ -394,6 +398,20 @@ def test_repeat_targets_lists_every_edge_once_per_copy():
     plain, attr = repeat_targets(ei, torch.arange(5.0)[:, None], 2)
     assert plain.t().tolist() == [[j, i * 2 + c] for j, i in ei.t().tolist() for c in range(2)]
     assert attr.flatten().tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
+
+
+def test_a_shared_edge_set_is_reused_only_for_the_same_unchanged_tensor():
+    ei = torch.tensor([[0, 1, 2, 3], [1, 0, 1, 0]])
+    first = shared_edge_set(ei, 4, 2)
+    assert shared_edge_set(ei, 4, 2) is first  # same tensor, same values, same node counts
+    assert shared_edge_set(ei, 4, 3) is not first  # other node counts
+    assert shared_edge_set(ei.clone(), 4, 2) is not first  # equal values, another tensor
+    with torch.inference_mode():  # its tensors could not be saved for a backward pass outside
+        assert shared_edge_set(ei, 4, 2) is not first
+    ei[1, 0] = 0  # edited in place: the edges into target 0 are now 0, 1 and 3
+    edited = shared_edge_set(ei, 4, 2)
+    assert edited is not first
+    assert edited.ptr.tolist() == [0, 3, 4] and edited.src.tolist() == [0, 1, 3, 2]
 
 
 def test_edge_chunks_cover_every_edge_once():
