@@ -3,14 +3,16 @@
     python bench/worlds.py                       # seeds 0 and 1, ~2 minutes of a core per training
     python bench/worlds.py --seeds 0 1 2 --out bench/results/issue24-worlds.json
     python bench/worlds.py --cost                # CPU time of a training step on the real AV2 samples
-    python bench/worlds.py --arms joint --seeds 0 1 2 --lr 3e-3 --steps 1000 --lr-drop 0.8  # the slow test's recipe
+    python bench/worlds.py --arms joint --seeds 0 1 2 --lr 1e-2 --steps 500 --scenes 100 --hidden 16 \
+        --lr-drop 1 --stage2 1                   # the first, smaller recipe (bench/results/issue24-multi-agent)
     python bench/worlds.py --demo joint:0=runs/joint_s0 marginal:0=runs/marginal_s0 ...  # the full demo
 
-The setting of tests/test_demo_multi.py: 100 generated scenes (data seed 0: 80 train, 10 val),
-scenes that keep every scored agent, hidden 16, ``zero_init_residual``, batch 8, one fixed
-shuffled order of the train batches, one thread; by default Adam at 1e-2 for 500 steps (the first
-recipe), ``--lr``, ``--steps``, ``--lr-drop`` set another (tests/test_demo_multi.py: 3e-3, 1000
-steps, 3e-4 from step 800). Per seed (the torch seed
+By default the setting of tests/test_demo_multi.py: 200 generated scenes (data seed 0: 160 train,
+20 val), scenes that keep every scored agent, hidden 32, ``zero_init_residual``, batch 8, one fixed
+shuffled order of the train batches, one thread, Adam at 3e-3 for 600 steps, stage 2 (eq:reg_s2)
+from step 210 (``--stage2 0.35``), 3e-4 from step 540 (``--lr-drop 0.9``); ``--scenes``,
+``--hidden``, ``--lr``, ``--steps``, ``--stage2``, ``--lr-drop`` set another (a fraction of 1
+turns that change off). Per seed (the torch seed
 of the initialisation and of that order), three arms scored with the av2 world metrics at K = 6
 (:func:`proin_pyg.metrics_multi.world_scores`) on the generated val split:
 
@@ -67,7 +69,7 @@ METRICS = ("avgMinFDE_6", "avgMinADE_6", "actorMR_6", "avgBrierMinFDE_6")
 ARMS = ("joint", "marginal")
 
 
-def data(root: Path, num_scenes: int = 100) -> GeneratedDataModule:
+def data(root: Path, num_scenes: int = 200) -> GeneratedDataModule:
     """The generated AV2 scenes of the slow test (data seed 0), processed under ``root``."""
     dm = GeneratedDataModule(format="av2", root=str(root / "gen"), num_scenes=num_scenes, seed=0, batch_size=8,
                              processed_root=str(root / "processed"), flip_p=0.0, mask_p=0.0,
@@ -77,41 +79,46 @@ def data(root: Path, num_scenes: int = 100) -> GeneratedDataModule:
     return dm
 
 
-def train_arm(dm: GeneratedDataModule, arm: str, seed: int, steps: int, hidden: int = 16, lr: float = 1e-2,
-              drop: float | None = None) -> ProInModule:
-    """``steps`` Adam steps at ``lr`` of the arm's network from torch seed ``seed`` (module docstring);
-    with ``drop``, the learning rate falls to ``lr / 10`` from step ``int(drop * steps)``."""
+def train_arm(dm: GeneratedDataModule, arm: str, seed: int, steps: int, hidden: int = 32, lr: float = 3e-3,
+              drop: float = 0.9, stage2: float = 0.35) -> ProInModule:
+    """``steps`` Adam steps at ``lr`` of the arm's network from torch seed ``seed`` (module docstring):
+    the learning rate falls to ``lr / 10`` from step ``int(drop * steps)`` and the loss is the second
+    stage's from step ``int(stage2 * steps)`` (a fraction of 1 or more: never)."""
     torch.manual_seed(seed)
     joint = arm == "joint"
     net = ProIn(**dm.network_args(), hidden=hidden, joint_worlds=joint, zero_init_residual=True)
-    module = ProInModule(net, loss=WorldLoss() if joint else ProInLoss(), multi_agent=True)
+    module = ProInModule(net, loss=WorldLoss() if joint else ProInLoss(), multi_agent=True, stage2_start_epoch=1)
     opt = torch.optim.Adam(module.parameters(), lr=lr)
     train = list(DataLoader(dm.dataset("train"), batch_size=8, shuffle=True))  # one order, every epoch
     module.train()
     for step in range(steps):
-        if drop is not None and step == int(drop * steps):
+        if step == int(drop * steps):
             for group in opt.param_groups:
                 group["lr"] = lr / 10
+        if step == int(stage2 * steps):
+            module.stage2_start_epoch = 0  # no Trainer: the epoch stays 0, so stage 2 starts here
         opt.zero_grad()
         module.training_step(train[step % len(train)], 0).backward()
         opt.step()
     return module.eval()
 
 
-def run(root: Path, seeds: list[int], steps: int, lr: float = 1e-2, drop: float | None = None,
-        arms: tuple[str, ...] = ARMS) -> dict[str, Any]:
+def run(root: Path, seeds: list[int], steps: int, scenes: int = 200, hidden: int = 32, lr: float = 3e-3,
+        drop: float = 0.9, stage2: float = 0.35, arms: tuple[str, ...] = ARMS) -> dict[str, Any]:
     """``{'setting', 'constant_velocity': {metric: value}, 'seeds': {seed: {arm: {metric: value}}}}``."""
-    dm = data(root)
+    dm = data(root, scenes)
     val = list(DataLoader(dm.dataset("val"), batch_size=8))
     scored = sum(int(b["agent"].is_scored.sum()) for b in val)
     cv = world_scores(ProInModule(ConstantVelocity(future_steps=60), multi_agent=True).predict_modes, val)
-    out: dict[str, Any] = {"setting": {"scenes": 100, "val_scenes": len(dm.dataset("val")), "val_scored": scored,
-                                       "hidden": 16, "steps": steps, "lr": lr, "lr_drop": drop, "batch": 8},
+    out: dict[str, Any] = {"setting": {"scenes": scenes, "val_scenes": len(dm.dataset("val")), "val_scored": scored,
+                                       "hidden": hidden, "steps": steps, "lr": lr, "lr_drop": drop,
+                                       "stage2": stage2, "batch": 8},
                            "constant_velocity": {m: cv[m] for m in METRICS}, "seeds": {}}
     for seed in seeds:
         for arm in arms:
             start = time.perf_counter()
-            scores = world_scores(train_arm(dm, arm, seed, steps, lr=lr, drop=drop).predict_modes, val)
+            module = train_arm(dm, arm, seed, steps, hidden=hidden, lr=lr, drop=drop, stage2=stage2)
+            scores = world_scores(module.predict_modes, val)
             row = {m: scores[m] for m in METRICS} | {"train_s": time.perf_counter() - start}
             out["seeds"].setdefault(str(seed), {})[arm] = row
             print(f"seed {seed} {arm}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()), flush=True)
@@ -231,10 +238,14 @@ def _verdict(p: Paired) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--steps", type=int, default=500)
-    parser.add_argument("--lr", type=float, default=1e-2, help="Adam's learning rate")
-    parser.add_argument("--lr-drop", type=float, default=None,
-                        help="fraction of the steps after which the learning rate is lr / 10")
+    parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--scenes", type=int, default=200, help="generated scenes (train, val and test)")
+    parser.add_argument("--hidden", type=int, default=32)
+    parser.add_argument("--lr", type=float, default=3e-3, help="Adam's learning rate")
+    parser.add_argument("--lr-drop", type=float, default=0.9,
+                        help="fraction of the steps after which the learning rate is lr / 10 (1: never)")
+    parser.add_argument("--stage2", type=float, default=0.35,
+                        help="fraction of the steps after which the loss is stage 2's (1: never)")
     parser.add_argument("--arms", default=",".join(ARMS), help="comma-separated: joint, marginal")
     parser.add_argument("--root", type=Path, default=REPO / "data" / "bench" / "worlds",
                         help="where the generated scenes are written and processed")
@@ -266,7 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = set(arms) - set(ARMS)
     if unknown:
         parser.error(f"--arms: unknown {sorted(unknown)}; choose from {', '.join(ARMS)}")
-    result = run(args.root, args.seeds, args.steps, lr=args.lr, drop=args.lr_drop, arms=arms)
+    result = run(args.root, args.seeds, args.steps, scenes=args.scenes, hidden=args.hidden, lr=args.lr,
+                 drop=args.lr_drop, stage2=args.stage2, arms=arms)
     atomic_write_text(args.out, json.dumps(result, indent=1) + "\n")
     print(table(result))
     print(f"wrote {args.out}")

@@ -1,11 +1,11 @@
 """The multi-agent demo's claim (issue 24, item 5) on a CPU-sized set: on generated AV2-format
 scenes, the joint decoder after a short training beats the constant-velocity world (every scored
 agent at its last velocity; one world, i.e. K copies) on avgMinFDE_6 of the generated val split.
-100 generated scenes (80 train, 10 val), hidden 16, 500 Adam steps at 1e-2, torch seed 0 (measured
-below; about 2 minutes of one CPU core). At this size other seeds land on both sides of the
-baseline, so the test is a smoke test of the whole path at one measured seed; the claim at several
-seeds is the full demo's, conf/demo_multi.yaml (3 of 3 seeds per arm under the baseline:
-bench/README.md, "Multi-agent demo")."""
+200 generated scenes (160 train, 20 val), hidden 32, 600 Adam steps at 3e-3 (3e-4 from step 540),
+stage 2 from step 210, batch 8, one thread: 2 to 3 minutes of one CPU core. Measured at torch seeds
+0, 1 and 2, the joint decoder ends 1.85 to 2.11 m under the baseline's 4.87 m (bench/README.md,
+"Multi-agent demo"); the test runs seed 0. The full demo, conf/demo_multi.yaml, holds the claim on
+500 scenes at 3 seeds per arm."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,7 +23,9 @@ from proin_pyg.module import ProInModule
 from proin_pyg.nn import ProIn
 from proin_pyg.worlds import scored_agents
 
-STEPS = 500
+STEPS = 600
+LR_DROP = 540     # Adam's 3e-3 becomes 3e-4 here
+STAGE2_FROM = 210  # eq:reg_s2 (stage 2) from here on
 
 
 def world_scores(module: ProInModule, loader: list) -> dict[str, float]:
@@ -33,7 +35,7 @@ def world_scores(module: ProInModule, loader: list) -> dict[str, float]:
 
 @pytest.mark.slow
 def test_joint_decoder_beats_the_constant_velocity_world_on_generated_av2(tmp_path: Path) -> None:
-    dm = GeneratedDataModule(format="av2", root=str(tmp_path / "gen"), num_scenes=100, seed=0, batch_size=8,
+    dm = GeneratedDataModule(format="av2", root=str(tmp_path / "gen"), num_scenes=200, seed=0, batch_size=8,
                              processed_root=str(tmp_path / "processed"), flip_p=0.0, mask_p=0.0,
                              test_split="val", dataset_kwargs={"keep_scored": True})
     dm.prepare_data()
@@ -44,21 +46,25 @@ def test_joint_decoder_beats_the_constant_velocity_world_on_generated_av2(tmp_pa
 
 def _train_and_compare(dm: GeneratedDataModule) -> None:
     torch.manual_seed(0)
-    net = ProIn(**dm.network_args(), hidden=16, joint_worlds=True, zero_init_residual=True)
-    module = ProInModule(net, loss=WorldLoss(), multi_agent=True)
-    opt = torch.optim.Adam(module.parameters(), lr=1e-2)
+    net = ProIn(**dm.network_args(), hidden=32, joint_worlds=True, zero_init_residual=True)
+    module = ProInModule(net, loss=WorldLoss(), multi_agent=True, stage2_start_epoch=1)
+    opt = torch.optim.Adam(module.parameters(), lr=3e-3)
     train = list(DataLoader(dm.dataset("train"), batch_size=8, shuffle=True))  # one order, every epoch
     val = list(DataLoader(dm.dataset("val"), batch_size=8))
     assert sum(int(scored_agents(b["agent"]).sum()) for b in val) > len(val)  # several per scene
     baseline = world_scores(ProInModule(ConstantVelocity(future_steps=60), multi_agent=True), val)
     module.train()
     for step in range(STEPS):
+        if step == LR_DROP:
+            opt.param_groups[0]["lr"] = 3e-4
+        if step == STAGE2_FROM:
+            module.stage2_start_epoch = 0  # no Trainer: the epoch stays 0, so stage 2 starts here
+        assert module.stage == (2 if step >= STAGE2_FROM else 1)
         opt.zero_grad()
         module.training_step(train[step % len(train)], 0).backward()
         opt.step()
     joint = world_scores(module, val)
-    # measured (torch CPU, 10 val scenes, 42 scored agents): constant velocity 7.36 m
-    # (avgMinADE_6 3.02, actorMR_6 0.405), joint decoder 6.72 m (2.78, 0.405); on the way 8.81 m
-    # at 300 steps, 6.69 at 350, 7.38 at 450: a short, noisy training, above the baseline from ~350
-    # (torch seed 1 of the same setting ends at 13.1 m, far above it: bench/README.md, bench/worlds.py)
-    assert joint["avgMinFDE_6"] < baseline["avgMinFDE_6"], (joint, baseline)
+    # measured (torch CPU, one thread, 20 val scenes): constant velocity 4.87 m; joint decoder at
+    # torch seeds 0 / 1 / 2: 3.02 / 2.76 / 2.87 m, on the way 7.6 m at 150 steps, 5.6 at 300, 4.1-4.5
+    # at 450 (bench/README.md, bench/worlds.py); a 1 m margin holds at every seed measured
+    assert joint["avgMinFDE_6"] < baseline["avgMinFDE_6"] - 1.0, (joint, baseline)
