@@ -368,6 +368,26 @@ def test_sparse_rows_transpose_equals_dense_product():
     torch.testing.assert_close(out, dense.t() @ g.bfloat16().float())
 
 
+def test_index_sums_of_small_edge_sets_equal_the_csr_products(monkeypatch: pytest.MonkeyPatch):
+    """A target-sorted scatter (and the gather's backward) of up to INDEX_SUM_MAX_ROWS edges runs
+    as index_add_: the same values and gradients as the CSR products, half input summed in float32."""
+    from proin_pyg.nn.kernels import sparse
+
+    ei = torch.stack([torch.randint(0, 6, (40,)), torch.randint(0, 9, (40,))])
+    ei[1, ei[1] == 4] = 5  # a target without edges
+    x, g = torch.randn(40, 3, requires_grad=True), torch.randn(9, 3, requires_grad=True)
+    results = []
+    for limit in (0, sparse.INDEX_SUM_MAX_ROWS):
+        monkeypatch.setattr(sparse, "INDEX_SUM_MAX_ROWS", limit)
+        edges = EdgeSet(ei, 6, 9)
+        out = edges.scatter_sum(x) + edges.gather_dst(g).sum(0)
+        results.append((out, *torch.autograd.grad(out.square().sum(), (x, g)),
+                        edges.scatter_sum(x.detach().bfloat16())))
+    for base, small in zip(*results):
+        torch.testing.assert_close(small, base, rtol=0, atol=0)
+    assert results[1][3].dtype == torch.float32
+
+
 def test_spmm_records_a_graph_only_when_needed():
     row, col = torch.tensor([0, 0, 2]), torch.tensor([1, 3, 3])
     op = SparseOp(row, col, (3, 4))

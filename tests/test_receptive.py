@@ -33,8 +33,9 @@ def test_nested_rows_make_every_lane_set_a_prefix():
     etype = torch.tensor([0, 0, 0, 0, 0, 1])
     needed = torch.zeros(6, dtype=torch.bool)
     needed[4] = True
-    sets = receptive.lane_sets(needed, index, 2)  # S_0 = {2..5}, S_1 = {3, 4, 5}, S_2 = {4}
-    rows = receptive.nested_rows(sets, [4, 3, 1], index, etype, 2)
+    levels = receptive.lane_levels(needed, index, 2)  # S_0 = {2..5}, S_1 = {3, 4, 5}, S_2 = {4}
+    assert receptive.set_sizes(levels, 2) == [4, 3, 1]
+    rows = receptive.nested_rows(levels, [4, 3, 1], index, etype, 2)
     assert rows.order.tolist() == [4, 3, 5, 2]  # S_2, then S_1 minus S_2, then S_0 minus S_1
     assert rows.rank.tolist() == [-1, -1, 3, 1, 0, 2]
     # per target row of S_1 (lanes 4, 3, 5) and slot (self, relation 0, relation 1): row + 1 in
@@ -52,9 +53,8 @@ def test_lane_conv_prefix_is_the_layers_rows():
     etype = torch.tensor([0, 1, 2, 0, 1, 2, 0, 1, 1])
     needed = torch.zeros(7, dtype=torch.bool)
     needed[[3, 6]] = True
-    sets = receptive.lane_sets(needed, index, 1)
-    sizes = torch.stack(sets).sum(1).tolist()
-    rows = receptive.nested_rows(sets, sizes, index, etype, 3)
+    levels = receptive.lane_levels(needed, index, 1)
+    rows = receptive.nested_rows(levels, receptive.set_sizes(levels, 1), index, etype, 3)
     assert rows.extra_counts == [1]
     with torch.no_grad():
         full = conv(x, index, etype)

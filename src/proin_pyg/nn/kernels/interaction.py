@@ -58,9 +58,7 @@ def fold(conv: InteractionConv) -> Folded:
     """
     if torch.is_grad_enabled():
         return _fold(conv)
-    params = [conv.w1.weight, conv.w3.weight, conv.phi1.lin2.weight, conv.phi1.lin2.bias,
-              conv.phi2.lin1.weight, conv.phi2.lin1.bias, conv.phi2.lin2.weight,
-              conv.phi2.lin2.bias, conv.phi3.lin1.weight, conv.phi3.lin1.bias]
+    params = _fold_inputs(conv)
     key = tuple((p.data_ptr(), p._version, p.dtype) for p in params)
     sums = torch.stack([p.sum() for p in params])  # no graph: autograd records nothing here
     hit = _CACHE.get(conv)
@@ -69,6 +67,26 @@ def fold(conv: InteractionConv) -> Folded:
     folded = _fold(conv)
     _CACHE[conv] = (key, sums, folded)
     return folded
+
+
+#: the parameters :func:`_fold` reads: (submodule path, parameter name)
+FOLD_INPUTS = ((("w1",), "weight"), (("w3",), "weight"), (("phi1", "lin2"), "weight"),
+               (("phi1", "lin2"), "bias"), (("phi2", "lin1"), "weight"), (("phi2", "lin1"), "bias"),
+               (("phi2", "lin2"), "weight"), (("phi2", "lin2"), "bias"), (("phi3", "lin1"), "weight"),
+               (("phi3", "lin1"), "bias"))
+
+
+def _fold_inputs(conv: InteractionConv) -> list[Tensor]:
+    """The :data:`FOLD_INPUTS` of ``conv``, read from the modules' own dicts on every call (so a
+    reassigned parameter or submodule is seen): ``nn.Module.__getattr__`` costs ~1.5 µs a name,
+    ~25 µs a layer."""
+    out = []
+    for path, name in FOLD_INPUTS:
+        mod = conv
+        for part in path:
+            mod = mod._modules[part]
+        out.append(mod._parameters[name])
+    return out
 
 
 def _fold(conv: InteractionConv) -> Folded:
@@ -154,7 +172,8 @@ def attend(conv: InteractionConv, x_src: Tensor, x_dst: Tensor, edges: EdgeSet, 
     else:
         out, alpha = _softmax_sum(conv, src_part, dst_part, edge_part, edges, fw, return_attention,
                                   copies, per_edge)
-    return out + F.linear(x_dst, conv.w2.weight), alpha
+    root = F.linear(x_dst, conv.w2.weight)
+    return (out.add_(root) if not torch.is_grad_enabled() else out + root), alpha  # out: a fresh sum
 
 
 def _chunked(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Tensor,
@@ -194,7 +213,7 @@ def _softmax_sum(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Te
     of ``dst_part`` [Nd·K, h] are K column blocks of one [Nd, K·h] row, so every per-target
     gather, max and sum runs on the E edges with K·h columns; the per-edge rows [E·K, h] go
     through the norms and Linears; the result is [Nd·K, h] again."""
-    h = dst_part.size(1)
+    h, inference = dst_part.size(1), not torch.is_grad_enabled()
     if copies > 1:
         pre = edges.gather_dst(dst_part.view(-1, copies * h)).view(-1, copies, h)
         pre = pre.add_(edge_part.unsqueeze(1)).view(-1, h)  # [E·K, h], row e·K + c; in place: a fresh gather
@@ -204,7 +223,7 @@ def _softmax_sum(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Te
             pre.add_(edges.gather_src(src_part))
         pre.add_(spmm(edges.group_op, edge_part) if edges.group_op is not None else edge_part)
     hid = F.relu_(conv.phi2.norm(pre))
-    if torch.is_grad_enabled():
+    if not inference:
         z = F.linear(hid, fw.logit, fw.logit_bias)
         value = F.linear(hid, fw.value).view(-1, copies * h)  # its bias fw.value_bias is added after the sum
         logit = F.linear(F.relu_(conv.phi3.norm(z)), conv.phi3.lin2.weight).view(-1, copies * h)
@@ -218,12 +237,14 @@ def _softmax_sum(conv: InteractionConv, src_part: Optional[Tensor], dst_part: Te
     # own max keeps its largest term at exp(0) = 1, whatever the other targets (scenes) hold
     e = logit.sub_(shift).exp_()  # in place: the linear's backward does not need its output
     den = edges.scatter_sum(e)  # [Nd, K·h]; >= 1 (the max term is exp(0)), 0 for targets without edges
-    # masked, not clamped: a target without edges divides its zero sum by 1, in any dtype (a
-    # clamp at 1e-30 is 0 in float16, where a GPU keeps these sums: 0/0 = NaN)
-    den = den.masked_fill(edges.no_edges(), 1.0)
-    weighted = value.mul_(e) if not torch.is_grad_enabled() else e * value  # in place: inference
-    bias = fw.value_bias if copies == 1 else fw.value_bias.repeat(copies)
-    out = torch.addcmul(edges.scatter_sum(weighted) / den, edges.has_edges(den.dtype), bias)
+    # + 1 where a target has no edges, not clamped: it divides its zero sum by 1, in any dtype (a
+    # clamp at 1e-30 is 0 in float16, where a GPU keeps these sums: 0/0 = NaN). An add of the 0/1
+    # column, not a masked_fill: the same values (x + 0 = x), ~10x faster on a CPU for [Nd, 1] masks
+    den = den.add_(edges.no_edges(den.dtype)) if inference else den + edges.no_edges(den.dtype)
+    weighted = value.mul_(e) if inference else e * value
+    # the bias of g W3 where a target has edges: [Nd, K, h] + [Nd, 1, 1] x [h] (no repeated bias)
+    summed = edges.scatter_sum(weighted).div_(den) if inference else edges.scatter_sum(weighted) / den
+    out = torch.addcmul(summed.view(-1, copies, h), edges.has_edges(den.dtype).unsqueeze(2), fw.value_bias)
     alpha = (e / den.index_select(0, edges.dst)).detach().view(-1, h) if return_attention else None
     return out.view(-1, h), alpha
 

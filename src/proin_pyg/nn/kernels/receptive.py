@@ -40,15 +40,28 @@ class PrunedLanes(NamedTuple):
     l2m: Optional[tuple[Tensor, Tensor]]
 
 
-def lane_sets(needed: Tensor, lane_index: Tensor, hops: int) -> list[Tensor]:
-    """Bool masks [L]: S_0 ⊇ S_1 ⊇ ... ⊇ S_hops = ``needed``, S_{l-1} = S_l ∪ sources of the
-    edges into S_l (``lane_index`` [2, E], all relations)."""
-    sets = [needed]
+def lane_levels(needed: Tensor, lane_index: Tensor, hops: int) -> Tensor:
+    """long [L]: how many of the sets S_0 ⊇ S_1 ⊇ ... ⊇ S_hops = ``needed`` (bool [L]) hold each
+    lane (lane ∈ S_l ⟺ level > l), S_{l-1} = S_l ∪ sources of the edges into S_l (``lane_index``
+    [2, E], all relations). One hop: a source's level is at least its targets' level − 1 (a
+    gather and a scatter max, no host synchronisation)."""
+    src, dst = lane_index[0], lane_index[1]
+    levels = needed.long().mul_(hops + 1)
     for _ in range(hops):
-        wider = sets[-1].clone()
-        wider[lane_index[0][sets[-1][lane_index[1]]]] = True
-        sets.append(wider)
-    return sets[::-1]
+        levels.scatter_reduce_(0, src, levels.index_select(0, dst).sub_(1), "amax")
+    return levels
+
+
+def lane_sets(needed: Tensor, lane_index: Tensor, hops: int) -> list[Tensor]:
+    """Bool masks [L]: S_0 ⊇ S_1 ⊇ ... ⊇ S_hops = ``needed`` (:func:`lane_levels`)."""
+    levels = lane_levels(needed, lane_index, hops)
+    return [levels > level for level in range(hops + 1)]
+
+
+def set_sizes(levels: Tensor, hops: int) -> list[int]:
+    """|S_0|, ..., |S_hops| of :func:`lane_levels`' ``levels`` (one host synchronisation)."""
+    counts = torch.bincount(levels, minlength=hops + 2)  # lanes per level 0 .. hops + 1
+    return counts.flip(0).cumsum(0).flip(0)[1:].tolist()
 
 
 class NestedRows(NamedTuple):
@@ -82,25 +95,30 @@ class NestedRows(NamedTuple):
     extra_counts: list[int]
 
 
-def nested_rows(sets: list[Tensor], sizes: list[int], lane_index: Tensor, lane_type: Tensor,
+def nested_rows(levels: Tensor, sizes: list[int], lane_index: Tensor, lane_type: Tensor,
                 num_relations: int) -> NestedRows:
-    """:class:`NestedRows` of the lane sets (:func:`lane_sets`: masks [L], S_0 ⊇ ... ⊇ S_n) with
-    ``sizes`` their sizes, over the typed lane edges ``lane_index`` [2, E], ``lane_type`` [E]."""
-    slots = num_relations + 1
-    held = torch.stack(sets).sum(0)  # [L]: lane ∈ S_l ⟺ held > l
-    order = torch.sort(held, descending=True, stable=True).indices[:sizes[0]]
-    rank = torch.full_like(held, -1).index_put_((order,), torch.arange(sizes[0], device=held.device))
-    edges = torch.cat([lane_index, lane_type[None]])[:, held[lane_index[1]] > 1]  # into S_1
-    slot, by_slot = torch.sort(rank[edges[1]] * slots + 1 + edges[2], stable=True)
-    src = rank[edges[0]].index_select(0, by_slot) + 1
+    """:class:`NestedRows` of the lane sets S_0 ⊇ ... ⊇ S_n given by ``levels`` [L] (lane ∈ S_l ⟺
+    level > l: :func:`lane_levels`) with ``sizes`` their sizes (:func:`set_sizes`), over the typed
+    lane edges ``lane_index`` [2, E], ``lane_type`` [E]."""
+    # row selections (index_select), not advanced indexing: 3x less per call on these sizes
+    slots, device = num_relations + 1, levels.device
+    order = torch.sort(levels, descending=True, stable=True).indices[:sizes[0]]
+    rank = torch.full_like(levels, -1).index_put_((order,), torch.arange(sizes[0], device=device))
+    into = (levels.index_select(0, lane_index[1]) > 1).nonzero().squeeze(1)  # the edges into S_1
+    key = rank.index_select(0, lane_index[1].index_select(0, into)).mul_(slots)
+    key = key.add_(lane_type.index_select(0, into)).add_(1)  # target row · (R+1) + 1 + relation
+    _, by_slot = torch.sort(key.int() if sizes[0] * slots < 2**31 else key, stable=True)
+    slot = key.index_select(0, by_slot)
+    src = rank.index_select(0, lane_index[0].index_select(0, into.index_select(0, by_slot))).add_(1)
     first = torch.ones_like(slot, dtype=torch.bool)
     first[1:] = slot[1:] != slot[:-1]
-    table = torch.zeros(sizes[1] * slots, dtype=torch.long, device=held.device)
-    table[::slots] = torch.arange(1, sizes[1] + 1, device=held.device)  # slot 0: the lane itself
-    table[slot[first]] = src[first]
-    extra = ~first
-    extra_slot, extra_src = slot[extra], src[extra]
-    bounds = torch.tensor([t * slots for t in sizes[1:]], device=held.device)
+    table = torch.zeros(sizes[1] * slots, dtype=torch.long, device=device)
+    table[::slots] = torch.arange(1, sizes[1] + 1, device=device)  # slot 0: the lane itself
+    at = first.nonzero().squeeze(1)
+    table.index_put_((slot.index_select(0, at),), src.index_select(0, at))
+    at = first.logical_not_().nonzero().squeeze(1)  # the slots' further edges
+    extra_slot, extra_src = slot.index_select(0, at), src.index_select(0, at)
+    bounds = torch.tensor([t * slots for t in sizes[1:]], device=device)
     counts = torch.searchsorted(extra_slot, bounds).tolist()
     return NestedRows(order, rank, sizes, table, extra_slot, extra_src, counts)
 
@@ -137,30 +155,32 @@ def needed_lanes_map_encoder(encoder: nn.Module, lane_x: Tensor, agent_feat: Ten
     Inputs are not modified.
     """
     num_lanes = lane_x.size(0)
+    if l2a_index.size(1) == 0 and (l2m is None or l2m[0].size(1) == 0):
+        return None  # no lane is read
     needed = torch.zeros(num_lanes, dtype=torch.bool, device=lane_x.device)
     needed[l2a_index[0]] = True
     if l2m is not None:
         needed[l2m[0][0]] = True
-    if not bool(needed.any()):
-        return None
     convs = list(encoder.convs)
-    sets = lane_sets(needed, lane_index, len(convs))
-    sizes = torch.stack(sets).sum(1).tolist()
+    levels = lane_levels(needed, lane_index, len(convs))
+    sizes = set_sizes(levels, len(convs))
     if sum(sizes[1:]) > MAX_SHARE * len(convs) * num_lanes:
         return None  # (nearly) every lane is read: the whole fused encoder is as fast
-    rows = nested_rows(sets, sizes, lane_index, lane_type, convs[0].num_relations)
+    rows = nested_rows(levels, sizes, lane_index, lane_type, convs[0].num_relations)
     m = encoder.lane_inputs(lane_x.index_select(0, rows.order))
     if encoder.fusion is not None:
-        into = sets[0][a2l_index[1]]
-        ei = torch.stack([a2l_index[0][into], rows.rank[a2l_index[1][into]]])
-        m, _ = encoder.fusion(agent_feat, m, ei, a2l_attr[into], False)
+        into = (levels.index_select(0, a2l_index[1]) > 0).nonzero().squeeze(1)  # edges into S_0
+        a2l = a2l_index.index_select(1, into)
+        ei = torch.stack([a2l[0], rows.rank.index_select(0, a2l[1])])
+        m, _ = encoder.fusion(agent_feat, m, ei, a2l_attr.index_select(0, into), False)
     for layer, conv in enumerate(convs, 1):
         m = lane_conv_prefix(conv, m, rows, layer)
     last = rows.rank
-    l2a = torch.stack([last[l2a_index[0]], l2a_index[1]])
-    l2m_out = None if l2m is None else (torch.stack([last[l2m[0][0]], l2m[0][1]]), l2m[1])
+    l2a = torch.stack([last.index_select(0, l2a_index[0]), l2a_index[1]])
+    l2m_out = None if l2m is None else (torch.stack([last.index_select(0, l2m[0][0]), l2m[0][1]]),
+                                        l2m[1])
     return PrunedLanes(m, l2a, l2m_out)
 
 
-__all__ = ["MAX_SHARE", "NestedRows", "PrunedLanes", "applies", "lane_conv_prefix", "lane_sets", "needed_lanes_map_encoder",
-           "nested_rows"]
+__all__ = ["MAX_SHARE", "NestedRows", "PrunedLanes", "applies", "lane_conv_prefix", "lane_levels",
+           "lane_sets", "needed_lanes_map_encoder", "nested_rows", "set_sizes"]

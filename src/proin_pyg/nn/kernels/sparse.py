@@ -19,6 +19,14 @@ import torch
 from torch import Tensor
 
 
+#: the most rows a target-sorted scatter sums with ``index_add_`` on a CPU (:class:`SparseOp`):
+#: a batch-1 layer's edges. There it beats the CSR product at 1 and 2 threads (its fixed cost
+#: dominates: e.g. 13 agents x 359 edges x 768 columns 40 against 60 µs at 1 thread); with more
+#: edges, at 2 threads, the CSR product's row-parallel kernel can be faster (a batch's 416 agents
+#: x 4,000+ edges x 128 columns: 80 against 120 µs)
+INDEX_SUM_MAX_ROWS = 4096
+
+
 def _csr(crow: Tensor, col: Tensor, shape: tuple[int, int], dtype: torch.dtype) -> Tensor:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
@@ -61,6 +69,11 @@ class SparseOp:
     lane relations' M^T: one row per (lane, relation)) the transpose runs as one row selection plus a
     sum of the few extra entries (:meth:`_gather_t`): a CSR product with that many output rows
     spends most of its time zero-filling and copying its output.
+
+    A side with a ``sum_index*`` set sums the rows of x into the rows that index names (its
+    columns are the identity and the index is sorted: a target-sorted scatter); up to
+    :data:`INDEX_SUM_MAX_ROWS` rows on a CPU it runs as ``index_add_`` (:meth:`_index_sum`), the
+    same sums in the same order, without the CSR product's per-call cost.
     """
 
     def __init__(self, row: Tensor, col: Tensor, shape: tuple[int, int],
@@ -68,9 +81,12 @@ class SparseOp:
                  gather_index_t: Optional[Tensor] = None,
                  csr: Optional[tuple[Tensor, Tensor]] = None,
                  csr_t: Optional[tuple[Tensor, Tensor]] = None,
-                 sparse_rows_t: bool = False) -> None:
+                 sparse_rows_t: bool = False,
+                 sum_index: Optional[Tensor] = None,
+                 sum_index_t: Optional[Tensor] = None) -> None:
         self.row, self.col, self.shape = row, col, shape
         self.gather_index, self.gather_index_t = gather_index, gather_index_t
+        self._sum_index = {False: sum_index, True: sum_index_t}
         self._struct = {False: csr, True: csr_t}  # known (crow, col) structures
         self._cache: dict[Any, Tensor] = {}
         self.sparse_rows_t = sparse_rows_t
@@ -121,9 +137,21 @@ class SparseOp:
             out.index_add_(0, extra_at, g.index_select(0, extra_from))
         return out
 
+    @staticmethod
+    def _index_sum(index: Tensor, x: Tensor, rows: int) -> Tensor:
+        """[rows, C]: Σ of x's rows into the rows ``index`` (sorted) names, as ``index_add_``; half
+        precision summed in float32, as in :meth:`_product`."""
+        if _needs_float(x):
+            x = x.float()
+        return x.new_zeros(rows, x.size(1)).index_add_(0, index, x)
+
     def _product(self, transpose: bool, x: Tensor) -> Tensor:
-        """CSR x dense. On a CPU, half-precision input (bfloat16 autocast) is summed in float32:
-        CPU has no half CSR kernels; the result is then float32. Other devices keep the dtype."""
+        """CSR x dense (or :meth:`_index_sum`, see the class). On a CPU, half-precision input
+        (bfloat16 autocast) is summed in float32: CPU has no half CSR kernels; the result is then
+        float32. Other devices keep the dtype."""
+        index = self._sum_index[transpose]
+        if index is not None and x.size(0) <= INDEX_SUM_MAX_ROWS and x.device.type == "cpu":
+            return self._index_sum(index, x, self.shape[1] if transpose else self.shape[0])
         if _needs_float(x):
             x = x.float()
         # under autocast, which would cast the product back to half (entered only then: it costs)
@@ -178,8 +206,10 @@ class EdgeSet:
         self._identity = perm is None
         by_dst = (self.ptr, eid)  # CSR of the [Nd, E] incidence: edges are sorted by target
         self._gather_src = SparseOp(eid, self.src, (e, num_src), gather_index=self.src)
-        self._gather_dst = SparseOp(eid, self.dst, (e, num_dst), gather_index=self.dst, csr_t=by_dst)
-        self._scatter_dst = SparseOp(self.dst, eid, (num_dst, e), gather_index_t=self.dst, csr=by_dst)
+        self._gather_dst = SparseOp(eid, self.dst, (e, num_dst), gather_index=self.dst, csr_t=by_dst,
+                                    sum_index_t=self.dst)
+        self._scatter_dst = SparseOp(self.dst, eid, (num_dst, e), gather_index_t=self.dst, csr=by_dst,
+                                     sum_index=self.dst)
 
         self.group_op: Optional[SparseOp] = None
         self.group_src: Optional[SparseOp] = None
@@ -274,11 +304,13 @@ class EdgeSet:
             self._masks[dtype] = has if dtype == torch.bool else has.to(dtype)
         return self._masks[dtype]
 
-    def no_edges(self) -> Tensor:
-        """bool [Nd, 1]: the targets without edges (built once)."""
-        if "none" not in self._masks:
-            self._masks["none"] = ~self.has_edges()
-        return self._masks["none"]
+    def no_edges(self, dtype: torch.dtype = torch.bool) -> Tensor:
+        """[Nd, 1]: whether each target has no edge (in ``dtype``: 1 / 0), built once per dtype."""
+        key = ("none", dtype)
+        if key not in self._masks:
+            none = ~self.has_edges()
+            self._masks[key] = none if dtype == torch.bool else none.to(dtype)
+        return self._masks[key]
 
     def segment_max(self, x: Tensor) -> Tensor:
         """[E, C] -> [Nd, C] max over each target's edges (no gradient; -inf for targets without
