@@ -104,18 +104,6 @@ def _back_to_back_round(shapes: Counter, reps: int) -> float:
     return total
 
 
-def call_p50(net: nn.Module, scene: object, iters: int = 40) -> float:
-    with torch.inference_mode():
-        for _ in range(3):
-            net(scene)
-        ts = []
-        for _ in range(iters):
-            t0 = time.perf_counter()
-            net(scene)
-            ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
-
-
 class Chain(nn.Module):
     """``n`` element-wise operators in a row (a multiply, then an add, then a ReLU, ...)."""
 
@@ -171,7 +159,8 @@ def main(argv: list[str] | None = None) -> None:
     rows, cats = [], {}
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        p50 = call_p50(net, scene)
+        wall_ms = latency_bench.interleaved({"fused": lambda: net(scene)}, 40)["fused"][0]
+        p50 = latency_bench.p50_p90(wall_ms)[0]
         shapes, ms, ops = product_shapes(net, scene, args.iters)
         rows.append((threads, p50, ops, shapes, ms, back_to_back_ms(shapes)))
         cats[threads] = ms

@@ -5,6 +5,7 @@ set ``kernels`` / ``checkpoint_stages`` / ``chunk_edges`` among the network's ar
 from __future__ import annotations
 
 import inspect
+import sys
 import warnings
 from pathlib import Path
 from types import SimpleNamespace
@@ -259,3 +260,15 @@ def test_an_old_checkpoint_resumes_training_from_the_command_line(generated_root
     assert added == {k: defaults[k] for k in added} and set(added) <= {"joint_worlds", "world_layers"}
     changed = [k for k in old["state_dict"] if not torch.equal(old["state_dict"][k], new["state_dict"][k])]
     assert changed  # it trained on from the old weights
+
+
+def test_a_config_naming_a_proin_outside_the_package_imports_nothing(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """A config's network class path is read only to find the former execution arguments: a module
+    outside proin_pyg is never imported for it (importing runs its code), and nothing is moved."""
+    (tmp_path / "foreign_net_module.py").write_text("raise RuntimeError('imported')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    config = {"model": {"init_args": {"model": {"class_path": "foreign_net_module.ProIn",
+                                                "init_args": {"kernels": "reference"}}}}}
+    assert migrate_config(config, "x.yaml") is None
+    assert "foreign_net_module" not in sys.modules

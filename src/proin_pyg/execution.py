@@ -253,6 +253,8 @@ def _network_class(class_path: Any) -> Optional[type]:
     module, _, name = class_path.rpartition(".")
     if not any(name == cls.__qualname__ for cls in DEPRECATED_NETWORK_ARGS):
         return None
+    if module != "proin_pyg" and not module.startswith("proin_pyg."):
+        return None  # the classes (and their re-exports) live in this package: import nothing else
     try:
         found = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError):
