@@ -3,7 +3,7 @@ against this machine's limits (issue 25, item 4: what stands between the fused A
 
     python bench/latency_floor.py [--preset AV1] [--iters 10] [--keep-freed-memory]
 
-Three tables, one process:
+Five tables, one process:
 
 1. The fused call's dense products (``aten::mm`` / ``addmm`` / ``bmm``, read from the PyTorch
    profiler with input shapes): MFLOP per call, and their time and rate inside the call at 1 and 2
@@ -12,7 +12,8 @@ Three tables, one process:
 2. The fixed cost of one operator: a chain of 500 element-wise operators on [13, 128] (one row per
    agent) and [359, 128] (one row per lane -> agent edge), torch eager against onnxruntime on its
    ONNX export, at 1 and 2 threads.
-3. The estimate: products at the back-to-back rate, plus the call's remaining operators at
+4. (The operator kinds' self time, from the profiler.)
+5. The estimate: products at the back-to-back rate, plus the call's remaining operators at
    onnxruntime's per-node cost, is what the same algebra could take as one graph; the p50 minus the
    products is what eager spends elsewhere.
 
@@ -21,7 +22,9 @@ The profiler adds its own cost per operator, so table 1's in-call times are uppe
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
+import resource
 import statistics
 import sys
 import tempfile
@@ -38,6 +41,9 @@ import latency as latency_bench  # noqa: E402
 import model as model_bench  # noqa: E402
 
 PRODUCTS = ("aten::mm", "aten::addmm", "aten::bmm")
+#: the module whose ``_softmax_sum`` :class:`ChainTimer` times (the package exports a function of
+#: the same name as the module, hence the import by name)
+KERNELS = importlib.import_module("proin_pyg.nn.kernels.interaction")
 
 
 #: profile categories of the operators that are not dense products: (label, operator names)
@@ -104,6 +110,84 @@ def _back_to_back_round(shapes: Counter, reps: int) -> float:
     return total
 
 
+def faults_per_call(net: nn.Module, scene: object, calls: int = 20) -> float:
+    """Minor page faults of this process per forward (after 3 warm-up calls)."""
+    with torch.inference_mode():
+        for _ in range(3):
+            net(scene)
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(calls):
+            net(scene)
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / calls
+
+
+class ChainTimer:
+    """Wraps ``KERNELS._softmax_sum`` while entered: the wall ms of each forward's chains
+    (:attr:`per_call`, one entry per :meth:`forward`), their products' shapes ((rows, h), (h, h))
+    x 3 per chain, and the arguments of the chain with the most rows."""
+
+    def __init__(self) -> None:
+        self.per_call: list[float] = []
+        self.shapes: Counter = Counter()
+        self.largest: tuple[int, tuple, dict] = (0, (), {})
+        self._ms = 0.0
+
+    def __enter__(self) -> "ChainTimer":
+        self._plain = KERNELS._softmax_sum
+        KERNELS._softmax_sum = self._timed
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        KERNELS._softmax_sum = self._plain
+
+    def _timed(self, *args: object, **kwargs: object) -> object:
+        t0 = time.perf_counter()
+        out = self._plain(*args, **kwargs)
+        self._ms += (time.perf_counter() - t0) * 1e3
+        dst_part, edges = args[2], args[4]
+        copies = args[7] if len(args) > 7 else kwargs.get("copies", 1)
+        rows, h = edges.num_edges * copies, dst_part.size(1)
+        if not self.per_call:  # the first forward gives the shapes
+            self.shapes[((rows, h), (h, h))] += 3
+        if rows > self.largest[0]:
+            self.largest = (rows, args, kwargs)
+        return out
+
+    def forward(self, net: nn.Module, scene: object) -> None:
+        self._ms = 0.0
+        net(scene)
+        self.per_call.append(self._ms)
+
+
+def chain_ms(net: nn.Module, scene: object, calls: int = 40) -> ChainTimer:
+    """The chains of ``calls`` forwards (after 3 warm-up calls), timed by a :class:`ChainTimer`."""
+    with torch.inference_mode(), ChainTimer() as timer:
+        for _ in range(3):
+            net(scene)
+        timer.shapes.clear()
+        for _ in range(calls):
+            timer.forward(net, scene)
+    return timer
+
+
+def compiled_chain_ms(timer: ChainTimer, calls: int = 100) -> tuple[float, float, float]:
+    """(eager ms, ``torch.compile`` ms, compile s) of the largest chain, alternated, medians."""
+    _, args, kwargs = timer.largest
+    plain = timer._plain
+    compiled = torch.compile(plain, dynamic=True)
+    with torch.inference_mode():
+        t0 = time.perf_counter()
+        compiled(*args, **kwargs)
+        compile_s = time.perf_counter() - t0
+        eager, comp = [], []
+        for _ in range(calls):
+            for fn, out in ((plain, eager), (compiled, comp)):
+                t0 = time.perf_counter()
+                fn(*args, **kwargs)
+                out.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(eager), statistics.median(comp), compile_s
+
+
 class Chain(nn.Module):
     """``n`` element-wise operators in a row (a multiply, then an add, then a ReLU, ...)."""
 
@@ -143,12 +227,92 @@ def per_operator_us(rows: int, threads: int, tmp: Path, n: int = 500, iters: int
     return statistics.median(eager) / n * 1e6, statistics.median(onnx) / n * 1e6
 
 
+def measure(net: nn.Module, scene: object, threads: int) -> dict:
+    """Tables 1 and 2's wall-clock figures at ``threads`` torch threads. Taken before anything else
+    (compiling, profiling) allocates: that changes what glibc's heap keeps between calls."""
+    torch.set_num_threads(threads)
+    wall_ms = latency_bench.interleaved({"fused": lambda: net(scene)}, 40)["fused"][0]
+    row = dict(threads=threads, p50=latency_bench.p50_p90(wall_ms)[0], faults=faults_per_call(net, scene))
+    chains = chain_ms(net, scene)
+    row.update(chains=chains, chain=statistics.median(chains.per_call),
+               chain_b2b=back_to_back_ms(chains.shapes), compiled=None)
+    return row
+
+
+def profiled(row: dict, net: nn.Module, scene: object, iters: int) -> None:
+    """Adds table 1's products and table 4's kinds to ``row``, from the profiler."""
+    torch.set_num_threads(row["threads"])
+    row["shapes"], row["ms"], row["ops"] = product_shapes(net, scene, iters)
+    row["b2b"] = back_to_back_ms(row["shapes"])
+
+
+def table(title: str, header: list[str], body: list[list[object]]) -> None:
+    """Prints a markdown table under ``title``."""
+    print(f"\n{title}")
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for cells in body:
+        print("| " + " | ".join(str(c) for c in cells) + " |")
+
+
+def print_products(preset: str, rows: list[dict]) -> None:
+    body = []
+    for r in rows:
+        mf, in_call = mflop(r["shapes"]), r["ms"]["dense products"]
+        body.append([r["threads"], f"{r['p50']:.1f}", f"{r['faults']:.0f}", r["ops"], sum(r["shapes"].values()),
+                     f"{mf:.0f}", f"{in_call:.2f} ({mf / in_call:.0f})", f"{r['b2b']:.2f} ({mf / r['b2b']:.0f})"])
+    table(f"The fused {preset} batch-1 call (hidden 128, torch {torch.__version__}; products from the profiler)",
+          ["torch threads", "call p50 ms", "minor page faults per call", "top-level operators", "products",
+           "product MFLOP", "products in the call ms (GFLOP/s)", "the same back to back ms (GFLOP/s)"], body)
+
+
+def print_chains(rows: list[dict]) -> None:
+    body = []
+    for r in rows:
+        rest, shapes = r["chain"] - r["chain_b2b"], r["chains"].shapes
+        sizes = " / ".join(str(a[0]) for (a, _), n in shapes.items() for _ in range(n // 3))
+        body.append([r["threads"], sum(shapes.values()) // 3, sizes, f"{r['chain']:.2f}", f"{r['chain_b2b']:.2f}",
+                     f"{rest:.2f}", f"{r['p50'] - rest:.1f}"])
+    table("G's per-edge chains (nn/kernels/interaction.py _softmax_sum, wall ms per call, median of 40 calls)",
+          ["torch threads", "chains per call", "their rows", "chains in the call", "their products back to back",
+           "the rest of the chains: the most a fused per-edge kernel could save", "call p50 minus that"], body)
+    if all(r["compiled"] for r in rows):
+        table("The largest chain, eager against torch.compile (inductor, dynamic shapes) of the same function, "
+              "alternated, median of 100",
+              ["torch threads", "rows", "eager ms", "torch.compile ms", "compile s"],
+              [[r["threads"], r["chains"].largest[0], *(f"{x:.2f}" for x in r["compiled"][:2]),
+                f"{r['compiled'][2]:.1f}"] for r in rows])
+
+
+def print_kinds(rows: list[dict]) -> None:
+    body = [[label, *(f"{r['ms'][label]:.2f}" for r in rows)] for label in rows[0]["ms"]]
+    body.append(["all (profiled)", *(f"{sum(r['ms'].values()):.2f}" for r in rows)])
+    table("Where the call's operator time goes (profiler self ms per call)",
+          ["operators", *(f"{r['threads']} thread{'s' if r['threads'] > 1 else ''}" for r in rows)], body)
+
+
+def print_estimate(rows: list[dict], per_op: dict) -> None:
+    body = []
+    for r in rows:
+        eager, onnx = per_op[(13, r["threads"])]
+        shed = r["ops"] * (eager - onnx) / 1e3
+        other = sum(r["ms"].values()) - r["ms"]["dense products"]
+        fused = r["p50"] - shed - (r["chain"] - r["chain_b2b"])
+        body.append([r["threads"], f"{r['p50']:.1f}", f"{r['b2b']:.1f}", f"{other:.1f}", f"{shed:.1f}",
+                     f"{r['p50'] - shed:.1f}", f"{fused:.1f}"])
+    table("The estimate (ms per call; the last column subtracts both savings, which overlap: a lower bound)",
+          ["torch threads", "call p50", "products back to back", "other operators (profiled)",
+           "operators x (eager - onnxruntime) fixed cost", "the same kernels as one graph: p50 minus that",
+           "and the per-edge chains fused as well"], body)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", choices=sorted(latency_bench.PRESETS), default="AV1")
     ap.add_argument("--iters", type=int, default=10, help="profiled forwards per thread count")
     ap.add_argument("--keep-freed-memory", action="store_true",
                     help="glibc keeps freed blocks (proin_pyg.memory.keep_freed_memory)")
+    ap.add_argument("--no-compile", action="store_true", help="skip torch.compile of the largest chain")
     args = ap.parse_args(argv)
     if args.keep_freed_memory:
         from proin_pyg.memory import keep_freed_memory
@@ -156,47 +320,25 @@ def main(argv: list[str] | None = None) -> None:
     scene = latency_bench.one_scene(args.preset)
     torch.manual_seed(0)
     net = model_bench.build(latency_bench.PRESETS[args.preset], "fused").eval()
-    rows, cats = [], {}
-    for threads in (1, 2):
-        torch.set_num_threads(threads)
-        wall_ms = latency_bench.interleaved({"fused": lambda: net(scene)}, 40)["fused"][0]
-        p50 = latency_bench.p50_p90(wall_ms)[0]
-        shapes, ms, ops = product_shapes(net, scene, args.iters)
-        rows.append((threads, p50, ops, shapes, ms, back_to_back_ms(shapes)))
-        cats[threads] = ms
-    print(f"\nThe fused {args.preset} batch-1 call (hidden 128, torch {torch.__version__}; products from the profiler)")
-    print("| torch threads | call p50 ms | top-level operators | products | product MFLOP | products in the call ms "
-          "(GFLOP/s) | the same back to back ms (GFLOP/s) |")
-    print("|---|---|---|---|---|---|---|")
-    for t, p50, ops, shapes, ms, b2b in rows:
-        mf, in_call = mflop(shapes), ms["dense products"]
-        print(f"| {t} | {p50:.1f} | {ops} | {sum(shapes.values())} | {mf:.0f} | {in_call:.2f} ({mf / in_call:.0f}) | "
-              f"{b2b:.2f} ({mf / b2b:.0f}) |")
-    print("\nWhere the call's operator time goes (profiler self ms per call)")
-    print("| operators | 1 thread | 2 threads |")
-    print("|---|---|---|")
-    for label in cats[1]:
-        print(f"| {label} | {cats[1][label]:.2f} | {cats[2][label]:.2f} |")
-    print(f"| all (profiled) | {sum(cats[1].values()):.2f} | {sum(cats[2].values()):.2f} |")
+    rows = [measure(net, scene, t) for t in (1, 2)]
+    for row in rows:
+        if not args.no_compile:
+            torch.set_num_threads(row["threads"])
+            row["compiled"] = compiled_chain_ms(row["chains"])
+        profiled(row, net, scene, args.iters)
+    print_products(args.preset, rows)
+    print_chains(rows)
+    print_kinds(rows)
     per_op = {}
     with tempfile.TemporaryDirectory() as tmp:
-        print("\nThe fixed cost of one operator (a chain of 500 element-wise operators)")
-        print("| rows x 128 | threads | torch eager µs / operator | onnxruntime µs / node |")
-        print("|---|---|---|---|")
         for rows_ in (13, 359):
             for t in (1, 2):
                 torch.set_num_threads(t)
                 per_op[(rows_, t)] = per_operator_us(rows_, t, Path(tmp))
-                print(f"| {rows_} | {t} | {per_op[(rows_, t)][0]:.2f} | {per_op[(rows_, t)][1]:.2f} |")
-    print("\nThe estimate (ms per call)")
-    print("| torch threads | call p50 | products back to back | other operators (profiled) | operators x (eager - "
-          "onnxruntime) fixed cost | the same kernels as one graph: p50 minus that |")
-    print("|---|---|---|---|---|---|")
-    for t, p50, ops, shapes, ms, b2b in rows:
-        eager, onnx = per_op[(13, t)]
-        shed = ops * (eager - onnx) / 1e3
-        other = sum(ms.values()) - ms["dense products"]
-        print(f"| {t} | {p50:.1f} | {b2b:.1f} | {other:.1f} | {shed:.1f} | {p50 - shed:.1f} |")
+    table("The fixed cost of one operator (a chain of 500 element-wise operators)",
+          ["rows x 128", "threads", "torch eager µs / operator", "onnxruntime µs / node"],
+          [[n, t, f"{e:.2f}", f"{o:.2f}"] for (n, t), (e, o) in per_op.items()])
+    print_estimate(rows, per_op)
 
 
 if __name__ == "__main__":
