@@ -129,28 +129,29 @@ class ChainTimer:
     def __init__(self) -> None:
         self.per_call: list[float] = []
         self.shapes: Counter = Counter()
-        self.largest: tuple[int, tuple, dict] = (0, (), {})
+        self.largest: tuple[int, tuple] = (0, ())
         self._ms = 0.0
 
     def __enter__(self) -> "ChainTimer":
-        self._plain = KERNELS._softmax_sum
+        self.plain = KERNELS._softmax_sum
         KERNELS._softmax_sum = self._timed
         return self
 
     def __exit__(self, *_: object) -> None:
-        KERNELS._softmax_sum = self._plain
+        KERNELS._softmax_sum = self.plain
 
-    def _timed(self, *args: object, **kwargs: object) -> object:
+    def _timed(self, conv: nn.Module, src_part: object, dst_part: torch.Tensor, edge_part: torch.Tensor,
+               edges: object, fw: object, return_attention: bool, copies: int = 1,
+               dst_per_edge: bool = False) -> object:
+        args = (conv, src_part, dst_part, edge_part, edges, fw, return_attention, copies, dst_per_edge)
         t0 = time.perf_counter()
-        out = self._plain(*args, **kwargs)
+        out = self.plain(*args)
         self._ms += (time.perf_counter() - t0) * 1e3
-        dst_part, edges = args[2], args[4]
-        copies = args[7] if len(args) > 7 else kwargs.get("copies", 1)
         rows, h = edges.num_edges * copies, dst_part.size(1)
         if not self.per_call:  # the first forward gives the shapes
             self.shapes[((rows, h), (h, h))] += 3
         if rows > self.largest[0]:
-            self.largest = (rows, args, kwargs)
+            self.largest = (rows, args)
         return out
 
     def forward(self, net: nn.Module, scene: object) -> None:
@@ -172,18 +173,18 @@ def chain_ms(net: nn.Module, scene: object, calls: int = 40) -> ChainTimer:
 
 def compiled_chain_ms(timer: ChainTimer, calls: int = 100) -> tuple[float, float, float]:
     """(eager ms, ``torch.compile`` ms, compile s) of the largest chain, alternated, medians."""
-    _, args, kwargs = timer.largest
-    plain = timer._plain
+    _, args = timer.largest
+    plain = timer.plain
     compiled = torch.compile(plain, dynamic=True)
     with torch.inference_mode():
         t0 = time.perf_counter()
-        compiled(*args, **kwargs)
+        compiled(*args)
         compile_s = time.perf_counter() - t0
         eager, comp = [], []
         for _ in range(calls):
             for fn, out in ((plain, eager), (compiled, comp)):
                 t0 = time.perf_counter()
-                fn(*args, **kwargs)
+                fn(*args)
                 out.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(eager), statistics.median(comp), compile_s
 
